@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Times relform's simulator side by side with the Python simulators its users would otherwise
+# pick — mpe2 simple_spread, VMAS navigation, JaxMARL's jitted MPE simple_spread — on this
+# machine, in one run, and prints JSON lines plus the Markdown table of docs/BENCHMARKS.md.
+#
+# The peers are installed from PyPI into a throwaway virtualenv (several GB: VMAS pulls torch).
+# Set PEER_VENV to an existing virtualenv to reuse one; PEER_SECONDS sets seconds per figure.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+venv="${PEER_VENV:-}"
+if [ -z "$venv" ]; then
+  scratch="$(mktemp -d)"
+  trap 'rm -rf "$scratch"' EXIT
+  venv="$scratch/venv"
+fi
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet --upgrade pip
+  "$venv/bin/pip" install --quiet mpe2==1.1.1 vmas==1.5.2 jaxmarl==0.2.0 jax torch
+fi
+
+cargo build --release --quiet -p learner
+"$venv/bin/python" scripts/peers/bench_peers.py --relform target/release/relform

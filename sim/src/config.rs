@@ -1,0 +1,657 @@
+//! The simulator's configuration: serde structs whose `Default` is the paper's MPE setting.
+//!
+//! Every field documents its unit, its default and where that default comes from: the paper
+//! (Yan et al., §IV), its public code (the MAPPO fork it trained with), the MVE simulator, or a
+//! choice of ours. A preset TOML under `configs/` overrides only what differs; unknown keys are an
+//! error that names the key. [`SimConfig::validate`] rejects values outside their domain with the
+//! key's path, the value and the reason, before any world is built.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+use crate::error::{Error, Result};
+
+/// The whole simulator configuration (one TOML document).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Number of agents present at the start of an episode, N. (default: 4, the paper's
+    /// baseline comparison.)
+    pub agents: usize,
+    /// Observation slots N_max, at least `agents`; slots beyond the present agents are zero with
+    /// active mask 0, so policies for several team sizes share one input layout (paper §III-B).
+    /// (default: absent = `agents`.)
+    pub max_agents: Option<usize>,
+    pub vehicle: VehicleConfig,
+    pub lidar: LidarConfig,
+    pub formation: FormationConfig,
+    pub reward: RewardConfig,
+    pub scenario: ScenarioConfig,
+    pub curriculum: CurriculumConfig,
+    pub disconnection: DisconnectionConfig,
+    pub sensing: SensingConfig,
+}
+
+/// One vehicle model for both settings (DESIGN.md "Kinematics"): wheelbase L > 0 is an
+/// Ackermann car commanded by (v_b, φ); L = 0 is a unicycle commanded by (v, ω).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VehicleConfig {
+    /// Wheelbase L in m; 0 selects the unicycle. (default: 0, the paper's MPE; MVE: 0.20.)
+    pub wheelbase: f32,
+    /// Speed limit |v| ≤ v_max in m/s. (default: 1.0, paper §IV-B; MVE: 0.361.)
+    pub v_max: f32,
+    /// Steering limit: |φ| ≤ φ_max in rad when L > 0, |ω| ≤ ω_max in rad/s when L = 0.
+    /// (default: 2.0 rad/s, our choice — the paper gives no MPE turn rate; MVE: 0.298 rad.)
+    pub steer_max: f32,
+    /// Rate at which the speed moves toward its command, m/s². (default: 10, so an MPE agent
+    /// reaches v_max within one 0.1 s step as MPE's damped particles do; MVE: 2.17.)
+    pub accel_max: f32,
+    /// Rate at which the steering (φ, or ω when L = 0) moves toward its command, rad/s
+    /// (rad/s² when L = 0). (default: 20, one step to full turn rate; MVE: 2.10.)
+    pub steer_rate_max: f32,
+    /// Decision period in s. (default: 0.1, MPE; MVE: 1.0, the paper's 1 Hz decisions.)
+    pub dt: f32,
+    /// Control sub-steps per decision (zero-order hold, exact arc per sub-step).
+    /// (default: 1; MVE: 100, the paper's 100 Hz control.)
+    pub substeps: u32,
+    /// Body length (along the heading) and width in m; the vehicle's centre is the midpoint of
+    /// its wheelbase. (default: 0.2 × 0.2, the paper's public code; its text says 0.01 m;
+    /// MVE: 0.25 × 0.18.)
+    pub body: [f32; 2],
+    /// Discrete action table: one `[speed, steer]` row per action, as fractions of
+    /// (v_max, steer_max) in [−1, 1]. (default: the paper's four MPE controls ω_L, ω_R, v_F, v_B
+    /// and their combinations: stop, forward, forward-left, forward-right, backward,
+    /// turn left, turn right.)
+    pub actions: Vec<[f32; 2]>,
+    /// What a collision does to a vehicle. (default: `count`, the paper's r_avoid; MVE: `freeze`.)
+    pub on_collision: CollisionResponse,
+}
+
+/// What happens to a vehicle that collides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CollisionResponse {
+    /// The collision only counts in r_avoid; the vehicle keeps moving (paper eq. 5).
+    Count,
+    /// The vehicle stops for the rest of the episode (MVE's crashed cars).
+    Freeze,
+}
+
+/// The 2-D lidar: `rays` rays evenly over 2π relative to the heading, range `range`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LidarConfig {
+    /// Number of rays M, angle resolution 2π/M; 0 turns the lidar off (its observation then
+    /// always reads "nothing within range"). (default: 60, the paper's code; MVE: 360.)
+    pub rays: usize,
+    /// Maximum range R in m. (default: 2.0, the paper's code; MVE: 12.)
+    pub range: f32,
+}
+
+/// The ideal formation q and how the formation error E(p, q) is computed (paper eq. 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FormationConfig {
+    /// Shape of the ideal formation for the full team. (default: `regular_polygon`.)
+    pub shape: FormationShape,
+    /// Side length in m of regular polygons (the full team's and, by default, the smaller
+    /// teams' after disconnections). (default: 4.0, the paper's square of side 4 m.)
+    pub side: f32,
+    /// The ideal positions, one `[x, y]` per agent, when `shape = "points"`.
+    pub points: Vec<[f32; 2]>,
+    /// Ideal formations for smaller teams (after disconnections); a team size without a preset
+    /// gets the regular polygon of side `side`. (default: none.)
+    pub presets: Vec<FormationPreset>,
+    /// Also accept the mirror image of q (the public code's SVD alignment does; the paper's
+    /// eq. 2 rotates only). (default: false.)
+    pub allow_reflection: bool,
+    /// Minimize E over the assignment of agents to slots (exact, over all permutations; at most
+    /// 8 agents). (default: false — agent i holds slot i.)
+    pub optimal_assignment: bool,
+}
+
+/// The kind of ideal formation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FormationShape {
+    /// A regular n-gon of side `side`.
+    RegularPolygon,
+    /// The list `points`, one per agent (asymmetric formations, paper §IV-C.5).
+    Points,
+}
+
+/// The ideal formation of one smaller team size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FormationPreset {
+    /// The team size this preset is for.
+    pub agents: usize,
+    /// Its ideal positions, one `[x, y]` per agent.
+    pub points: Vec<[f32; 2]>,
+}
+
+/// Reward weights and collision margins (paper eq. 3–5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardConfig {
+    /// α, the navigation weight in r = r_form + α r_navi + β r_avoid. (default: 5, paper §IV-C.3.)
+    pub alpha: f32,
+    /// β, the avoidance weight. (default: 10, paper §IV-C.3.)
+    pub beta: f32,
+    /// δ_ij per pair of kinds: a collision is counted when the gap between two bodies (0 when
+    /// they overlap) is at most the margin.
+    pub margins: CollisionMargins,
+}
+
+/// Collision margins δ_ij in m, one per pair of kinds of entity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CollisionMargins {
+    /// Agent–agent margin. (default: 0, bodies touching; MVE: 0.03.)
+    pub agent_agent: f32,
+    /// Agent–obstacle margin. (default: 0; MVE: 0.03, its 0.17 m safety radius around 0.14 m
+    /// obstacles.)
+    pub agent_obstacle: f32,
+}
+
+/// Where agents start, where they go, where obstacles are (paper §IV-B).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScenarioConfig {
+    /// Agents spawn uniformly in the square [−s, s]² with s this half-extent, m, with a random
+    /// heading. (default: 2.0, paper §IV-B.)
+    pub spawn_half_extent: f32,
+    /// Minimum gap between spawned bodies, m (rejection sampling). (default: 0.1, our choice.)
+    pub spawn_gap: f32,
+    /// Distance [min, max] of the destination from the spawn centre, m, along +x. (default:
+    /// [40, 44]: at least 36 m from every spawn point, paper §IV-B.)
+    pub destination_distance: [f32; 2],
+    /// Obstacle radius range [min, max], m. (default: [0.1, 0.5], the paper's code; its text
+    /// says [0.01, 0.05]; MVE: [0.14, 0.14].)
+    pub obstacle_radius: [f32; 2],
+    /// Width (across the path) of the band between start and destination where obstacles are
+    /// placed uniformly, m. (default: 16, our choice: twice the square's diagonal plus margin.)
+    pub obstacle_band_width: f32,
+    /// No obstacle centre within this distance of the spawn square or of the destination, m.
+    /// (default: 2.0, our choice.)
+    pub obstacle_clearance: f32,
+    /// Episode length in decision steps. (default: 500: 50 s of MPE time, enough for 40 m at
+    /// 1 m/s.)
+    pub episode_length: u32,
+    /// The episode ends (terminated) when the active agents' centroid is within this distance
+    /// of the destination, m. (default: 1.0, our choice.)
+    pub arrival_radius: f32,
+    /// Curriculum level 0–4 used when the world is built. (default: 0, paper §III-C.)
+    pub level: usize,
+}
+
+/// The obstacle curriculum (paper §III-C, §IV-C.4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CurriculumConfig {
+    /// Obstacle density per m² of each level. (default: [0, 0.01, 0.02, 0.03, 0.05], paper
+    /// §IV-C.4.)
+    pub densities: Vec<f32>,
+}
+
+/// Agents leaving the team during an episode (paper §IV-C.3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DisconnectionConfig {
+    /// Scheduled disconnections: at decision step `step`, agent `agent` leaves. (default: none;
+    /// the adaptation experiment: steps 144 and 263.)
+    pub schedule: Vec<ScheduledDisconnection>,
+    /// Probability per step that one randomly chosen active agent leaves. (default: 0.)
+    pub random_rate: f32,
+    /// Random disconnections stop when this many agents remain. (default: 3, the smallest
+    /// teacher team of the paper.)
+    pub min_agents: usize,
+}
+
+/// One scheduled disconnection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduledDisconnection {
+    /// Decision step (0-based, counted from the episode start) at whose beginning it happens.
+    pub step: u32,
+    /// Index of the agent that leaves.
+    pub agent: usize,
+}
+
+/// Imperfect relative sensing, beyond the paper (all off by default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SensingConfig {
+    /// Standard deviation of Gaussian noise on observed ranges to other agents and to the
+    /// destination, m. (default: 0.)
+    pub range_noise_std: f32,
+    /// Standard deviation of Gaussian noise on observed bearings, rad. (default: 0.)
+    pub bearing_noise_std: f32,
+    /// Probability that an agent does not hear a given neighbour in a step: that slot reads as
+    /// absent (zeros). (default: 0.)
+    pub link_dropout: f32,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            agents: 4,
+            max_agents: None,
+            vehicle: VehicleConfig::default(),
+            lidar: LidarConfig::default(),
+            formation: FormationConfig::default(),
+            reward: RewardConfig::default(),
+            scenario: ScenarioConfig::default(),
+            curriculum: CurriculumConfig::default(),
+            disconnection: DisconnectionConfig::default(),
+            sensing: SensingConfig::default(),
+        }
+    }
+}
+
+impl Default for VehicleConfig {
+    fn default() -> Self {
+        VehicleConfig {
+            wheelbase: 0.0,
+            v_max: 1.0,
+            steer_max: 2.0,
+            accel_max: 10.0,
+            steer_rate_max: 20.0,
+            dt: 0.1,
+            substeps: 1,
+            body: [0.2, 0.2],
+            actions: vec![
+                [0.0, 0.0],
+                [1.0, 0.0],
+                [1.0, 1.0],
+                [1.0, -1.0],
+                [-1.0, 0.0],
+                [0.0, 1.0],
+                [0.0, -1.0],
+            ],
+            on_collision: CollisionResponse::Count,
+        }
+    }
+}
+
+impl Default for LidarConfig {
+    fn default() -> Self {
+        LidarConfig {
+            rays: 60,
+            range: 2.0,
+        }
+    }
+}
+
+impl Default for FormationConfig {
+    fn default() -> Self {
+        FormationConfig {
+            shape: FormationShape::RegularPolygon,
+            side: 4.0,
+            points: Vec::new(),
+            presets: Vec::new(),
+            allow_reflection: false,
+            optimal_assignment: false,
+        }
+    }
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig {
+            alpha: 5.0,
+            beta: 10.0,
+            margins: CollisionMargins::default(),
+        }
+    }
+}
+
+impl Default for CollisionMargins {
+    fn default() -> Self {
+        CollisionMargins {
+            agent_agent: 0.0,
+            agent_obstacle: 0.0,
+        }
+    }
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        ScenarioConfig {
+            spawn_half_extent: 2.0,
+            spawn_gap: 0.1,
+            destination_distance: [40.0, 44.0],
+            obstacle_radius: [0.1, 0.5],
+            obstacle_band_width: 16.0,
+            obstacle_clearance: 2.0,
+            episode_length: 500,
+            arrival_radius: 1.0,
+            level: 0,
+        }
+    }
+}
+
+impl Default for CurriculumConfig {
+    fn default() -> Self {
+        CurriculumConfig {
+            densities: vec![0.0, 0.01, 0.02, 0.03, 0.05],
+        }
+    }
+}
+
+impl Default for DisconnectionConfig {
+    fn default() -> Self {
+        DisconnectionConfig {
+            schedule: Vec::new(),
+            random_rate: 0.0,
+            min_agents: 3,
+        }
+    }
+}
+
+impl Default for SensingConfig {
+    fn default() -> Self {
+        SensingConfig {
+            range_noise_std: 0.0,
+            bearing_noise_std: 0.0,
+            link_dropout: 0.0,
+        }
+    }
+}
+
+/// The most agents `optimal_assignment` enumerates permutations for (8! = 40 320).
+pub const MAX_ASSIGNMENT_AGENTS: usize = 8;
+
+impl SimConfig {
+    /// Parses a TOML document (layered on the defaults) and validates it.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self> {
+        let config: SimConfig = toml::from_str(text).map_err(|e| Error::ConfigParse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The resolved configuration as TOML (what a run directory records).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a SimConfig always serializes to TOML")
+    }
+
+    /// Observation slots N_max.
+    pub fn slots(&self) -> usize {
+        self.max_agents.unwrap_or(self.agents)
+    }
+
+    /// Obstacle density of a curriculum level, per m².
+    pub fn density(&self, level: usize) -> Result<f32> {
+        self.curriculum
+            .densities
+            .get(level)
+            .copied()
+            .ok_or_else(|| {
+                Error::config(
+                    "scenario.level",
+                    level,
+                    format!(
+                        "the curriculum has levels 0..={}",
+                        self.curriculum.densities.len().saturating_sub(1)
+                    ),
+                )
+            })
+    }
+
+    /// Checks every value against its domain; the error names the key, the value and the reason.
+    pub fn validate(&self) -> Result<()> {
+        let c = self;
+        check(
+            c.agents >= 2,
+            "agents",
+            c.agents,
+            "a formation needs at least 2 agents",
+        )?;
+        if let Some(slots) = c.max_agents {
+            check(
+                slots >= c.agents,
+                "max_agents",
+                slots,
+                format!("must be at least agents = {}", c.agents),
+            )?;
+        }
+
+        let v = &c.vehicle;
+        check(
+            finite_at_least(v.wheelbase, 0.0),
+            "vehicle.wheelbase",
+            v.wheelbase,
+            "must be ≥ 0 (0 = unicycle)",
+        )?;
+        positive("vehicle.v_max", v.v_max)?;
+        positive("vehicle.steer_max", v.steer_max)?;
+        if v.wheelbase > 0.0 {
+            check(
+                v.steer_max < std::f32::consts::FRAC_PI_2,
+                "vehicle.steer_max",
+                v.steer_max,
+                "a steering angle must be below π/2 rad when wheelbase > 0",
+            )?;
+        }
+        positive("vehicle.accel_max", v.accel_max)?;
+        positive("vehicle.steer_rate_max", v.steer_rate_max)?;
+        positive("vehicle.dt", v.dt)?;
+        check(
+            v.substeps >= 1,
+            "vehicle.substeps",
+            v.substeps,
+            "must be at least 1",
+        )?;
+        positive("vehicle.body[0] (length)", v.body[0])?;
+        positive("vehicle.body[1] (width)", v.body[1])?;
+        check(
+            !v.actions.is_empty(),
+            "vehicle.actions",
+            &v.actions,
+            "the action table needs at least one row",
+        )?;
+        for (i, row) in v.actions.iter().enumerate() {
+            for (j, x) in row.iter().enumerate() {
+                check(
+                    x.is_finite() && (-1.0..=1.0).contains(x),
+                    format!("vehicle.actions[{i}][{j}]"),
+                    x,
+                    "action rows are fractions of the limits, in [-1, 1]",
+                )?;
+            }
+        }
+
+        positive("lidar.range", c.lidar.range)?;
+
+        let f = &c.formation;
+        positive("formation.side", f.side)?;
+        if f.shape == FormationShape::Points {
+            check(
+                f.points.len() == c.agents,
+                "formation.points",
+                &f.points,
+                format!("has {} points but agents = {}", f.points.len(), c.agents),
+            )?;
+            finite_points("formation.points", &f.points)?;
+        }
+        for (i, p) in f.presets.iter().enumerate() {
+            check(
+                (2..=c.agents).contains(&p.agents),
+                format!("formation.presets[{i}].agents"),
+                p.agents,
+                format!("a preset is for a team of 2..={} agents", c.agents),
+            )?;
+            check(
+                p.points.len() == p.agents,
+                format!("formation.presets[{i}].points"),
+                &p.points,
+                format!(
+                    "has {} points but the preset is for {} agents",
+                    p.points.len(),
+                    p.agents
+                ),
+            )?;
+            finite_points(&format!("formation.presets[{i}].points"), &p.points)?;
+        }
+        if f.optimal_assignment {
+            check(
+                c.agents <= MAX_ASSIGNMENT_AGENTS,
+                "formation.optimal_assignment",
+                true,
+                format!(
+                    "exact assignment enumerates permutations: at most {MAX_ASSIGNMENT_AGENTS} agents, got {}",
+                    c.agents
+                ),
+            )?;
+        }
+
+        let r = &c.reward;
+        check(
+            r.alpha.is_finite(),
+            "reward.alpha",
+            r.alpha,
+            "must be finite",
+        )?;
+        check(r.beta.is_finite(), "reward.beta", r.beta, "must be finite")?;
+        non_negative("reward.margins.agent_agent", r.margins.agent_agent)?;
+        non_negative("reward.margins.agent_obstacle", r.margins.agent_obstacle)?;
+
+        let s = &c.scenario;
+        positive("scenario.spawn_half_extent", s.spawn_half_extent)?;
+        non_negative("scenario.spawn_gap", s.spawn_gap)?;
+        range_pair("scenario.destination_distance", s.destination_distance)?;
+        range_pair("scenario.obstacle_radius", s.obstacle_radius)?;
+        positive("scenario.obstacle_band_width", s.obstacle_band_width)?;
+        non_negative("scenario.obstacle_clearance", s.obstacle_clearance)?;
+        check(
+            s.episode_length >= 1,
+            "scenario.episode_length",
+            s.episode_length,
+            "must be at least 1",
+        )?;
+        non_negative("scenario.arrival_radius", s.arrival_radius)?;
+        // The spawn square must fit the team with its gaps, or rejection sampling never ends.
+        let body_diag = v.body[0].hypot(v.body[1]);
+        let cell = body_diag + s.spawn_gap;
+        let per_row = (2.0 * s.spawn_half_extent / cell).floor() as usize;
+        check(
+            per_row * per_row >= 2 * c.agents,
+            "scenario.spawn_half_extent",
+            s.spawn_half_extent,
+            format!(
+                "too small to place {} bodies of {:?} m with gap {} m",
+                c.agents, v.body, s.spawn_gap
+            ),
+        )?;
+
+        check(
+            !c.curriculum.densities.is_empty(),
+            "curriculum.densities",
+            &c.curriculum.densities,
+            "needs at least one level",
+        )?;
+        for (i, d) in c.curriculum.densities.iter().enumerate() {
+            non_negative(&format!("curriculum.densities[{i}]"), *d)?;
+        }
+        c.density(s.level)?;
+
+        let d = &c.disconnection;
+        for (i, e) in d.schedule.iter().enumerate() {
+            check(
+                e.agent < c.agents,
+                format!("disconnection.schedule[{i}].agent"),
+                e.agent,
+                format!("there are agents 0..{}", c.agents),
+            )?;
+        }
+        probability("disconnection.random_rate", d.random_rate)?;
+        check(
+            (1..=c.agents).contains(&d.min_agents),
+            "disconnection.min_agents",
+            d.min_agents,
+            format!("must be in 1..={}", c.agents),
+        )?;
+
+        let n = &c.sensing;
+        non_negative("sensing.range_noise_std", n.range_noise_std)?;
+        non_negative("sensing.bearing_noise_std", n.bearing_noise_std)?;
+        probability("sensing.link_dropout", n.link_dropout)?;
+        Ok(())
+    }
+}
+
+fn check(
+    ok: bool,
+    field: impl Into<String>,
+    value: impl std::fmt::Debug,
+    reason: impl Into<String>,
+) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::config(field, value, reason))
+    }
+}
+
+fn finite_at_least(x: f32, min: f32) -> bool {
+    x.is_finite() && x >= min
+}
+
+fn positive(field: &str, x: f32) -> Result<()> {
+    check(
+        x.is_finite() && x > 0.0,
+        field,
+        x,
+        "must be a finite number > 0",
+    )
+}
+
+fn non_negative(field: &str, x: f32) -> Result<()> {
+    check(
+        finite_at_least(x, 0.0),
+        field,
+        x,
+        "must be a finite number ≥ 0",
+    )
+}
+
+fn probability(field: &str, p: f32) -> Result<()> {
+    check(
+        p.is_finite() && (0.0..=1.0).contains(&p),
+        field,
+        p,
+        "a probability is in [0, 1]",
+    )
+}
+
+fn range_pair(field: &str, [lo, hi]: [f32; 2]) -> Result<()> {
+    check(
+        lo.is_finite() && hi.is_finite() && lo > 0.0,
+        field,
+        [lo, hi],
+        "bounds must be finite and > 0",
+    )?;
+    check(lo <= hi, field, [lo, hi], "needs min ≤ max")
+}
+
+fn finite_points(field: &str, points: &[[f32; 2]]) -> Result<()> {
+    for (i, p) in points.iter().enumerate() {
+        check(
+            p[0].is_finite() && p[1].is_finite(),
+            format!("{field}[{i}]"),
+            p,
+            "coordinates must be finite",
+        )?;
+    }
+    Ok(())
+}

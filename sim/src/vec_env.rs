@@ -1,0 +1,263 @@
+//! E environments stepped in parallel, writing into caller-provided buffers.
+//!
+//! The buffers' layout is fixed so that an actor can hand over the slices of a shared-memory
+//! sample itself, with no copy (DESIGN.md "Data flow"). Env e, slot i (row e·N_max + i):
+//!
+//! | buffer        | element | per env                        | row                         |
+//! |---------------|---------|--------------------------------|-----------------------------|
+//! | `obs`         | f32     | N_max · width                  | `ObsLayout::width()` floats |
+//! | `shared_obs`  | f32     | N_max · shared_width           | `ObsLayout::shared_width()` |
+//! | `rewards`     | f32     | N_max                          | r_i of the step             |
+//! | `active`      | u8      | N_max                          | 1 present, 0 absent         |
+//! | `dones`       | u8      | 1                              | [`Done`] as u8              |
+//!
+//! Actions are one `u32` per env and slot (absent slots are ignored). An env whose episode ends
+//! is reset at once with the next seed of its sequence: the step's rewards and done flag belong
+//! to the finished episode, its observations to the new one. Statistics of finished episodes
+//! are collected by [`VecEnv::drain_finished`].
+//!
+//! Env e's k-th episode uses seed `episode_seed(seed, e, k)`, and each env owns its generator,
+//! so results do not depend on the number of threads.
+
+use rayon::prelude::*;
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::observation::ObsLayout;
+use crate::stats::EpisodeStats;
+use crate::world::{StepOutcome, World, WorldParams};
+
+/// The `dones` value of an env after a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Done {
+    Running = 0,
+    /// The team arrived: no bootstrapping past this step.
+    Terminated = 1,
+    /// The episode hit its length limit: the value of its last state still counts.
+    Truncated = 2,
+}
+
+/// The caller's buffers for one step (layout in the module docs).
+pub struct StepBuffers<'a> {
+    pub obs: &'a mut [f32],
+    pub shared_obs: &'a mut [f32],
+    pub rewards: &'a mut [f32],
+    pub active: &'a mut [u8],
+    pub dones: &'a mut [u8],
+}
+
+/// The vectorized environment.
+pub struct VecEnv {
+    params: Arc<WorldParams>,
+    worlds: Vec<World>,
+    episodes_started: Vec<u64>,
+    finished: Vec<Vec<EpisodeStats>>,
+    seed: u64,
+    pool: Option<rayon::ThreadPool>,
+}
+
+/// The seed of env `env`'s `episode`-th episode in a run seeded with `seed` (SplitMix64 mixing,
+/// so neighbouring envs and episodes get unrelated streams).
+pub fn episode_seed(seed: u64, env: usize, episode: u64) -> u64 {
+    splitmix64(splitmix64(seed ^ splitmix64(env as u64)) ^ episode)
+}
+
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl VecEnv {
+    /// `envs` worlds at curriculum `level`, stepped on a private pool of `threads` threads (1:
+    /// on the caller's thread), kept apart from the global pool the network uses.
+    pub fn new(
+        params: Arc<WorldParams>,
+        envs: usize,
+        level: usize,
+        seed: u64,
+        threads: usize,
+    ) -> Result<Self> {
+        if envs == 0 {
+            return Err(Error::config(
+                "envs",
+                envs,
+                "a VecEnv needs at least one environment",
+            ));
+        }
+        if threads == 0 {
+            return Err(Error::config(
+                "threads",
+                threads,
+                "at least one thread steps the environments",
+            ));
+        }
+        let worlds = (0..envs)
+            .map(|e| World::new(Arc::clone(&params), level, episode_seed(seed, e, 0)))
+            .collect::<Result<Vec<_>>>()?;
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("relform-sim-{i}"))
+                    .build()
+                    .map_err(|e| Error::config("threads", threads, e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        Ok(VecEnv {
+            params,
+            worlds,
+            episodes_started: vec![1; envs],
+            finished: vec![Vec::new(); envs],
+            seed,
+            pool,
+        })
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.worlds.len()
+    }
+
+    pub fn layout(&self) -> ObsLayout {
+        self.params.layout
+    }
+
+    pub fn params(&self) -> &Arc<WorldParams> {
+        &self.params
+    }
+
+    pub fn worlds(&self) -> &[World] {
+        &self.worlds
+    }
+
+    /// Length every buffer of [`StepBuffers`] must have, and the actions: (obs, shared_obs,
+    /// per-slot buffers, dones).
+    pub fn buffer_lengths(&self) -> (usize, usize, usize, usize) {
+        let l = self.layout();
+        let rows = self.num_envs() * l.slots();
+        (
+            rows * l.width(),
+            rows * l.shared_width(),
+            rows,
+            self.num_envs(),
+        )
+    }
+
+    /// The curriculum level of episodes started from now on.
+    pub fn set_level(&mut self, level: usize) -> Result<()> {
+        self.worlds.iter_mut().try_for_each(|w| w.set_level(level))
+    }
+
+    /// Writes the current observations (after construction, or to re-read them); rewards are
+    /// zeroed and dones set to running.
+    pub fn observe(&mut self, out: StepBuffers<'_>) -> Result<()> {
+        self.check(None, &out)?;
+        let l = self.layout();
+        let (w, sw, slots) = (l.width(), l.shared_width(), l.slots());
+        for (e, world) in self.worlds.iter_mut().enumerate() {
+            let rows = e * slots..(e + 1) * slots;
+            world.observe(
+                &mut out.obs[rows.start * w..rows.end * w],
+                &mut out.shared_obs[rows.start * sw..rows.end * sw],
+                &mut out.active[rows.clone()],
+            );
+            out.rewards[rows].fill(0.0);
+            out.dones[e] = Done::Running as u8;
+        }
+        Ok(())
+    }
+
+    /// Steps every env with `actions` (one per env and slot) and writes the results into `out`.
+    pub fn step(&mut self, actions: &[u32], out: StepBuffers<'_>) -> Result<()> {
+        self.check(Some(actions), &out)?;
+        let l = self.layout();
+        let (w, sw, slots) = (l.width(), l.shared_width(), l.slots());
+        let seed = self.seed;
+        let work = self
+            .worlds
+            .par_iter_mut()
+            .zip(self.episodes_started.par_iter_mut())
+            .zip(self.finished.par_iter_mut())
+            .zip(actions.par_chunks(slots))
+            .zip(out.obs.par_chunks_mut(slots * w))
+            .zip(out.shared_obs.par_chunks_mut(slots * sw))
+            .zip(out.rewards.par_chunks_mut(slots))
+            .zip(out.active.par_chunks_mut(slots))
+            .zip(out.dones.par_iter_mut())
+            .enumerate();
+        let run = move || {
+            work.try_for_each(
+                |(
+                    e,
+                    (
+                        (
+                            ((((((world, started), finished), actions), obs), shared), rewards),
+                            active,
+                        ),
+                        done,
+                    ),
+                )| {
+                    let n = world.agents();
+                    let outcome = world.step(&actions[..n], e)?;
+                    for (i, r) in rewards.iter_mut().enumerate() {
+                        *r = if i < n { world.reward(i).total } else { 0.0 };
+                    }
+                    *done = match outcome {
+                        StepOutcome::Running => Done::Running,
+                        StepOutcome::Terminated => Done::Terminated,
+                        StepOutcome::Truncated => Done::Truncated,
+                    } as u8;
+                    if outcome != StepOutcome::Running {
+                        finished.push(world.episode_stats());
+                        world.reset(episode_seed(seed, e, *started));
+                        *started += 1;
+                    }
+                    world.observe(obs, shared, active);
+                    Ok::<(), Error>(())
+                },
+            )
+        };
+        match &self.pool {
+            Some(pool) => pool.install(run),
+            None => run(),
+        }
+    }
+
+    /// Statistics of the episodes that finished since the last call, in env order.
+    pub fn drain_finished(&mut self) -> impl Iterator<Item = EpisodeStats> + '_ {
+        self.finished.iter_mut().flat_map(|f| f.drain(..))
+    }
+
+    fn check(&self, actions: Option<&[u32]>, out: &StepBuffers<'_>) -> Result<()> {
+        let (obs, shared, per_slot, dones) = self.buffer_lengths();
+        let checks = [
+            ("obs", obs, out.obs.len()),
+            ("shared_obs", shared, out.shared_obs.len()),
+            ("rewards", per_slot, out.rewards.len()),
+            ("active", per_slot, out.active.len()),
+            ("dones", dones, out.dones.len()),
+            ("actions", per_slot, actions.map_or(per_slot, <[u32]>::len)),
+        ];
+        for (name, expected, got) in checks {
+            if expected != got {
+                return Err(Error::BufferLength {
+                    name,
+                    expected,
+                    got,
+                });
+            }
+        }
+        // Reject a bad action before any env moves, so an error leaves every env untouched.
+        let (slots, table) = (self.layout().slots(), &self.params.actions);
+        for (row, &a) in actions.unwrap_or_default().iter().enumerate() {
+            if a as usize >= table.len() && row % slots < self.params.config().agents {
+                table.command(a, row / slots, row % slots)?;
+            }
+        }
+        Ok(())
+    }
+}

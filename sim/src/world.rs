@@ -1,0 +1,784 @@
+//! One environment: N vehicles, circular obstacles, a destination, the ideal formation.
+//!
+//! A decision step ([`World::step`]) runs, in order: scheduled and random disconnections,
+//! kinematics of every active vehicle (sub-stepped, see [`crate::kinematics`]), collision
+//! counting with parry2d distance queries, the formation error, the rewards of paper eq. 3–5,
+//! and termination. [`World::observe`] then writes the relative observations (see
+//! [`crate::observation`]). Everything random comes from the episode's own generator, seeded by
+//! [`World::reset`], so an episode is a function of its seed alone.
+//!
+//! Rewards (eq. 3): r_i = r_form + α·r_navi,i + β·r_avoid,i with r_form = −E(p, q)/G(q) shared by
+//! the team (eq. 4), r_navi,i = D_i^{t−1} − D_i^t (eq. 5's navigation term, per agent) and
+//! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles.
+
+use parry2d::math::{Pose, Vector};
+use parry2d::shape::{Ball, Cuboid, Shape};
+use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use rand_pcg::Pcg64Mcg;
+use std::f32::consts::PI;
+use std::sync::Arc;
+
+use crate::config::{CollisionResponse, SimConfig};
+use crate::error::{Error, Result};
+use crate::formation::{ErrorOptions, IdealFormation};
+use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
+use crate::lidar::{Circle, Lidar, Nearest, NearestReturn, ObstacleGrid, Target};
+use crate::observation::ObsLayout;
+use crate::stats::{EpisodeAccumulator, EpisodeStats};
+
+/// Everything derived once from a validated configuration and shared by all environments.
+#[derive(Debug)]
+pub struct WorldParams {
+    config: SimConfig,
+    pub kinematics: Kinematics,
+    pub actions: ActionTable,
+    pub lidar: Lidar,
+    pub layout: ObsLayout,
+    /// The ideal formation of each team size n (index n), `None` below 2 agents.
+    ideals: Vec<Option<IdealFormation>>,
+    pub error_options: ErrorOptions,
+    /// Half length and half width of a body.
+    pub half_extents: [f32; 2],
+    /// Radius of the circle around a body.
+    pub bounding_radius: f32,
+    body: Cuboid,
+    /// The schedule of disconnections, sorted by step.
+    schedule: Vec<(u32, usize)>,
+    range_noise: Option<Normal<f32>>,
+    bearing_noise: Option<Normal<f32>>,
+}
+
+impl WorldParams {
+    /// Validates `config` and derives the shared parts of every world built from it.
+    pub fn new(config: SimConfig) -> Result<Self> {
+        config.validate()?;
+        let f = &config.formation;
+        let mut ideals = vec![None, None];
+        for n in 2..=config.agents {
+            let preset = f.presets.iter().find(|p| p.agents == n);
+            let ideal = match (preset, n == config.agents, f.shape) {
+                (Some(p), _, _) => IdealFormation::from_points(&p.points)?,
+                (None, true, crate::config::FormationShape::Points) => {
+                    IdealFormation::from_points(&f.points)?
+                }
+                (None, _, _) => IdealFormation::regular_polygon(n, f.side)?,
+            };
+            ideals.push(Some(ideal));
+        }
+        let half_extents = [0.5 * config.vehicle.body[0], 0.5 * config.vehicle.body[1]];
+        let mut schedule: Vec<(u32, usize)> = config
+            .disconnection
+            .schedule
+            .iter()
+            .map(|e| (e.step, e.agent))
+            .collect();
+        schedule.sort_unstable();
+        let noise = |std: f32| {
+            (std > 0.0).then(|| Normal::new(0.0, std).expect("std validated finite and > 0"))
+        };
+        Ok(WorldParams {
+            kinematics: Kinematics::new(&config.vehicle),
+            actions: ActionTable::new(&config.vehicle),
+            lidar: Lidar::new(config.lidar.rays, config.lidar.range),
+            layout: ObsLayout::new(config.slots()),
+            ideals,
+            error_options: ErrorOptions {
+                allow_reflection: f.allow_reflection,
+                optimal_assignment: f.optimal_assignment,
+            },
+            half_extents,
+            bounding_radius: half_extents[0].hypot(half_extents[1]),
+            body: Cuboid::new(Vector::new(half_extents[0], half_extents[1])),
+            schedule,
+            range_noise: noise(config.sensing.range_noise_std),
+            bearing_noise: noise(config.sensing.bearing_noise_std),
+            config,
+        })
+    }
+
+    /// The validated configuration.
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    /// Cell side of the obstacle grid: one lidar range (a scan then visits at most 3 × 3
+    /// cells), and at least a body plus the largest obstacle and its margin.
+    fn grid_cell(&self, max_radius: f32) -> f32 {
+        let collision_reach =
+            self.bounding_radius + max_radius + self.config.reward.margins.agent_obstacle;
+        self.lidar.range().max(collision_reach)
+    }
+
+    /// The ideal formation for a team of `n` agents.
+    pub fn ideal(&self, n: usize) -> Option<&IdealFormation> {
+        self.ideals.get(n).and_then(Option::as_ref)
+    }
+}
+
+/// The reward of one agent in one step, by component (paper eq. 3).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct RewardParts {
+    /// r_form = −E/G.
+    pub form: f32,
+    /// r_navi = D^{t−1} − D^t, m.
+    pub navi: f32,
+    /// r_avoid = −(collisions this step).
+    pub avoid: f32,
+    /// r_form + α r_navi + β r_avoid.
+    pub total: f32,
+}
+
+/// How a step ended the episode, if it did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepOutcome {
+    Running,
+    /// The team arrived at the destination.
+    Terminated,
+    /// The episode reached its length limit.
+    Truncated,
+}
+
+/// One environment.
+#[derive(Debug, Clone)]
+pub struct World {
+    params: Arc<WorldParams>,
+    level: usize,
+    seed: u64,
+    rng: Pcg64Mcg,
+    t: u32,
+    vehicles: Vec<VehicleState>,
+    centres: Vec<[f32; 2]>,
+    active: Vec<bool>,
+    frozen: Vec<bool>,
+    destination: [f32; 2],
+    distance_to_destination: Vec<f32>,
+    obstacles: ObstacleGrid,
+    obstacle_scratch: Vec<Circle>,
+    rewards: Vec<RewardParts>,
+    collisions: Vec<u32>,
+    last_actions: Vec<u32>,
+    commands: Vec<[f32; 2]>,
+    lidar_nearest: Vec<Option<NearestReturn>>,
+    formation_error: f64,
+    formation_scale: f64,
+    next_scheduled: usize,
+    ideal_changed: bool,
+    positions_scratch: Vec<[f64; 2]>,
+    episode: EpisodeAccumulator,
+}
+
+impl World {
+    /// A world at curriculum `level`, reset with episode seed `seed`.
+    pub fn new(params: Arc<WorldParams>, level: usize, seed: u64) -> Result<Self> {
+        params.config.density(level)?;
+        let n = params.config.agents;
+        let mut world = World {
+            level,
+            seed,
+            rng: Pcg64Mcg::seed_from_u64(seed),
+            t: 0,
+            vehicles: vec![VehicleState::default(); n],
+            centres: vec![[0.0; 2]; n],
+            active: vec![true; n],
+            frozen: vec![false; n],
+            destination: [0.0; 2],
+            distance_to_destination: vec![0.0; n],
+            obstacles: ObstacleGrid::default(),
+            obstacle_scratch: Vec::new(),
+            rewards: vec![RewardParts::default(); n],
+            collisions: vec![0; n],
+            last_actions: vec![0; n],
+            commands: vec![[0.0; 2]; n],
+            lidar_nearest: vec![None; n],
+            formation_error: 0.0,
+            formation_scale: 1.0,
+            next_scheduled: 0,
+            ideal_changed: false,
+            positions_scratch: Vec::with_capacity(n),
+            episode: EpisodeAccumulator::default(),
+            params,
+        };
+        world.reset(seed);
+        Ok(world)
+    }
+
+    /// Sets the curriculum level of the next episodes (the current one keeps its obstacles).
+    pub fn set_level(&mut self, level: usize) -> Result<()> {
+        self.params.config.density(level)?;
+        self.level = level;
+        Ok(())
+    }
+
+    /// Starts a new episode from `seed`: spawn, destination, obstacles.
+    pub fn reset(&mut self, seed: u64) {
+        let p = Arc::clone(&self.params);
+        let cfg = &p.config;
+        let s = &cfg.scenario;
+        self.seed = seed;
+        self.rng = Pcg64Mcg::seed_from_u64(seed);
+        self.clear_team();
+
+        // Spawn: uniform in the square, random heading, bounding circles apart by spawn_gap.
+        let half = s.spawn_half_extent;
+        let min_sep = 2.0 * p.bounding_radius + s.spawn_gap;
+        for i in 0..self.vehicles.len() {
+            let centre = loop {
+                let c = [
+                    self.rng.random_range(-half..=half),
+                    self.rng.random_range(-half..=half),
+                ];
+                let clear = self.centres[..i]
+                    .iter()
+                    .all(|o| (o[0] - c[0]).hypot(o[1] - c[1]) >= min_sep);
+                if clear {
+                    break c;
+                }
+            };
+            let theta = self.rng.random_range(-PI..PI);
+            let back = 0.5 * p.kinematics.wheelbase;
+            self.vehicles[i] = VehicleState {
+                x: centre[0] - back * theta.cos(),
+                y: centre[1] - back * theta.sin(),
+                theta,
+                v: 0.0,
+                steer: 0.0,
+            };
+            self.centres[i] = centre;
+        }
+
+        // Destination along +x from the spawn centre.
+        let [d_lo, d_hi] = s.destination_distance;
+        self.destination = [self.rng.random_range(d_lo..=d_hi), 0.0];
+
+        // Obstacles: uniform over the band between start and destination, rejected near both.
+        let density = cfg
+            .density(self.level)
+            .expect("level validated by new/set_level");
+        let region = self.obstacle_region();
+        let area = (region[2] - region[0]) * (region[3] - region[1]);
+        let count = (density * area).round() as usize;
+        let [r_lo, r_hi] = s.obstacle_radius;
+        self.obstacle_scratch.clear();
+        while self.obstacle_scratch.len() < count {
+            let c = [
+                self.rng.random_range(region[0]..=region[2]),
+                self.rng.random_range(region[1]..=region[3]),
+            ];
+            let radius = if r_lo < r_hi {
+                self.rng.random_range(r_lo..=r_hi)
+            } else {
+                r_lo
+            };
+            let near_spawn = c[0].abs().max(c[1].abs()) < half + s.obstacle_clearance;
+            let near_goal = (c[0] - self.destination[0]).hypot(c[1] - self.destination[1])
+                < s.obstacle_clearance;
+            if !near_spawn && !near_goal {
+                self.obstacle_scratch.push(Circle { centre: c, radius });
+            }
+        }
+        self.obstacles
+            .rebuild(&self.obstacle_scratch, p.grid_cell(r_hi));
+        self.begin_episode();
+    }
+
+    /// Replaces the current episode's state: every agent present at `vehicles` (one per agent,
+    /// rear-axle states), the obstacles and the destination. For tests, scripted scenarios and a
+    /// simulator that mirrors real cars; the episode clock and statistics restart.
+    pub fn place(
+        &mut self,
+        vehicles: &[VehicleState],
+        obstacles: &[Circle],
+        destination: [f32; 2],
+    ) -> Result<()> {
+        if vehicles.len() != self.vehicles.len() {
+            return Err(Error::BufferLength {
+                name: "vehicles",
+                expected: self.vehicles.len(),
+                got: vehicles.len(),
+            });
+        }
+        let p = Arc::clone(&self.params);
+        self.clear_team();
+        self.vehicles.copy_from_slice(vehicles);
+        for (i, v) in vehicles.iter().enumerate() {
+            self.centres[i] = p.kinematics.centre(v);
+        }
+        self.destination = destination;
+        let r_hi = obstacles.iter().map(|c| c.radius).fold(0.0, f32::max);
+        self.obstacles.rebuild(obstacles, p.grid_cell(r_hi));
+        self.begin_episode();
+        Ok(())
+    }
+
+    /// Every agent present and moving, the clock at 0, nothing done yet.
+    fn clear_team(&mut self) {
+        self.t = 0;
+        self.next_scheduled = 0;
+        self.ideal_changed = false;
+        self.active.fill(true);
+        self.frozen.fill(false);
+        self.last_actions.fill(0);
+        self.rewards.fill(RewardParts::default());
+        self.collisions.fill(0);
+        self.lidar_nearest.fill(None);
+    }
+
+    fn begin_episode(&mut self) {
+        for i in 0..self.vehicles.len() {
+            self.distance_to_destination[i] = self.distance_to(i, self.destination);
+        }
+        self.update_formation_error();
+        self.episode.begin(self.seed, self.level);
+    }
+
+    /// The axis-aligned region obstacles are drawn from: [x_min, y_min, x_max, y_max].
+    pub fn obstacle_region(&self) -> [f32; 4] {
+        let w = 0.5 * self.params.config.scenario.obstacle_band_width;
+        [0.0, -w, self.destination[0], w]
+    }
+
+    fn distance_to(&self, i: usize, target: [f32; 2]) -> f32 {
+        let c = self.centres[i];
+        length(target[0] - c[0], target[1] - c[1])
+    }
+
+    /// Advances one decision step under `actions` (one per agent; ignored for absent agents).
+    /// `env` only names this world in errors.
+    pub fn step(&mut self, actions: &[u32], env: usize) -> Result<StepOutcome> {
+        let p = Arc::clone(&self.params);
+        let cfg = &p.config;
+        let n = self.vehicles.len();
+        if actions.len() != n {
+            return Err(Error::BufferLength {
+                name: "actions",
+                expected: n,
+                got: actions.len(),
+            });
+        }
+        // Validate every action before anything moves, so an error leaves the world untouched.
+        for (i, &a) in actions.iter().enumerate() {
+            self.commands[i] = p.actions.command(a, env, i)?;
+        }
+        self.last_actions.copy_from_slice(actions);
+
+        self.disconnect_due();
+
+        for i in 0..n {
+            if self.active[i] && !self.frozen[i] {
+                p.kinematics
+                    .advance(&mut self.vehicles[i], self.commands[i]);
+                self.centres[i] = p.kinematics.centre(&self.vehicles[i]);
+            }
+        }
+
+        self.count_collisions();
+        if cfg.vehicle.on_collision == CollisionResponse::Freeze {
+            for i in 0..n {
+                if self.active[i] && self.collisions[i] > 0 {
+                    self.frozen[i] = true;
+                    self.vehicles[i].v = 0.0;
+                    self.vehicles[i].steer = 0.0;
+                }
+            }
+        }
+
+        self.update_formation_error();
+        let r_form = -(self.formation_error / self.formation_scale) as f32;
+        let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
+        for i in 0..n {
+            if !self.active[i] {
+                self.rewards[i] = RewardParts::default();
+                continue;
+            }
+            let d = self.distance_to(i, self.destination);
+            let navi = self.distance_to_destination[i] - d;
+            self.distance_to_destination[i] = d;
+            let avoid = -(self.collisions[i] as f32);
+            self.rewards[i] = RewardParts {
+                form: r_form,
+                navi,
+                avoid,
+                total: r_form + alpha * navi + beta * avoid,
+            };
+        }
+        self.t += 1;
+
+        let arrived = self.centroid_distance_to_destination() <= cfg.scenario.arrival_radius;
+        let outcome = if arrived {
+            StepOutcome::Terminated
+        } else if self.t >= cfg.scenario.episode_length {
+            StepOutcome::Truncated
+        } else {
+            StepOutcome::Running
+        };
+        self.episode.record_step(
+            &self.rewards,
+            &self.active,
+            &self.collisions,
+            self.normalized_formation_error(),
+            arrived,
+        );
+        Ok(outcome)
+    }
+
+    fn disconnect_due(&mut self) {
+        let p = Arc::clone(&self.params);
+        self.ideal_changed = false;
+        while let Some(&(step, agent)) = p.schedule.get(self.next_scheduled) {
+            if step > self.t {
+                break;
+            }
+            self.next_scheduled += 1;
+            if step == self.t && self.active[agent] {
+                self.disconnect(agent);
+            }
+        }
+        let d = &p.config.disconnection;
+        if d.random_rate > 0.0
+            && self.active_count() > d.min_agents
+            && self.rng.random::<f32>() < d.random_rate
+        {
+            let k = self.rng.random_range(0..self.active_count());
+            let agent = (0..self.active.len())
+                .filter(|&i| self.active[i])
+                .nth(k)
+                .expect("k < active count");
+            self.disconnect(agent);
+        }
+    }
+
+    fn disconnect(&mut self, agent: usize) {
+        self.active[agent] = false;
+        self.vehicles[agent].v = 0.0;
+        self.vehicles[agent].steer = 0.0;
+        self.collisions[agent] = 0;
+        self.lidar_nearest[agent] = None;
+        self.ideal_changed = true;
+    }
+
+    fn count_collisions(&mut self) {
+        let p = &*self.params;
+        let margins = &p.config.reward.margins;
+        let n = self.vehicles.len();
+        self.collisions.fill(0);
+        for i in 0..n {
+            if !self.active[i] {
+                continue;
+            }
+            let pose_i = self.body_pose(i);
+            let reach = p.bounding_radius + margins.agent_obstacle;
+            let mut hits = 0;
+            self.obstacles.for_each_near(self.centres[i], reach, |c| {
+                let ball = Ball::new(c.radius);
+                if gap(
+                    &pose_i,
+                    &p.body,
+                    &Pose::translation(c.centre[0], c.centre[1]),
+                    &ball,
+                ) <= margins.agent_obstacle
+                {
+                    hits += 1;
+                }
+            });
+            self.collisions[i] += hits;
+            for j in i + 1..n {
+                if !self.active[j] {
+                    continue;
+                }
+                let (a, b) = (self.centres[i], self.centres[j]);
+                if length(a[0] - b[0], a[1] - b[1]) > 2.0 * p.bounding_radius + margins.agent_agent
+                {
+                    continue;
+                }
+                if gap(&pose_i, &p.body, &self.body_pose(j), &p.body) <= margins.agent_agent {
+                    self.collisions[i] += 1;
+                    self.collisions[j] += 1;
+                }
+            }
+        }
+    }
+
+    fn body_pose(&self, i: usize) -> Pose {
+        let c = self.centres[i];
+        Pose::new(Vector::new(c[0], c[1]), self.vehicles[i].theta)
+    }
+
+    fn update_formation_error(&mut self) {
+        let p = &*self.params;
+        self.positions_scratch.clear();
+        for i in 0..self.vehicles.len() {
+            if self.active[i] {
+                let c = self.centres[i];
+                self.positions_scratch.push([c[0] as f64, c[1] as f64]);
+            }
+        }
+        match p.ideal(self.positions_scratch.len()) {
+            Some(ideal) => {
+                self.formation_error = ideal.error(&self.positions_scratch, p.error_options);
+                self.formation_scale = ideal.scale();
+            }
+            None => {
+                self.formation_error = 0.0;
+                self.formation_scale = 1.0;
+            }
+        }
+    }
+
+    fn centroid_distance_to_destination(&self) -> f32 {
+        let (mut sx, mut sy, mut k) = (0.0, 0.0, 0.0);
+        for (c, &a) in self.centres.iter().zip(&self.active) {
+            if a {
+                sx += c[0];
+                sy += c[1];
+                k += 1.0;
+            }
+        }
+        if k == 0.0 {
+            return f32::INFINITY;
+        }
+        length(self.destination[0] - sx / k, self.destination[1] - sy / k)
+    }
+
+    /// Writes every slot's observation (N_max rows of `layout.width()`), shared observation
+    /// (N_max rows of `layout.shared_width()`) and active mask (N_max entries).
+    pub fn observe(&mut self, obs: &mut [f32], shared: &mut [f32], active: &mut [u8]) {
+        let p = Arc::clone(&self.params);
+        let layout = p.layout;
+        let (w, slots, n) = (layout.width(), layout.slots(), self.vehicles.len());
+        debug_assert_eq!(obs.len(), slots * w);
+        debug_assert_eq!(shared.len(), slots * layout.shared_width());
+        debug_assert_eq!(active.len(), slots);
+        let sensing = &p.config.sensing;
+        for i in 0..slots {
+            let row = &mut obs[i * w..(i + 1) * w];
+            if i >= n || !self.active[i] {
+                row.fill(0.0);
+                active[i] = 0;
+                continue;
+            }
+            active[i] = 1;
+            let me = self.centres[i];
+            let (sin_t, cos_t) = self.vehicles[i].theta.sin_cos();
+            // (range, cos, sin) of a point in agent i's frame, with the configured sensing noise.
+            let relative = |target: [f32; 2], rng: &mut Pcg64Mcg| -> [f32; 3] {
+                let (dx, dy) = (target[0] - me[0], target[1] - me[1]);
+                let d = length(dx, dy);
+                let (mut c, mut s) = if d > 0.0 {
+                    ((dx * cos_t + dy * sin_t) / d, (dy * cos_t - dx * sin_t) / d)
+                } else {
+                    (1.0, 0.0)
+                };
+                let mut range = d;
+                if let Some(noise) = &p.range_noise {
+                    // A measured range is never negative.
+                    range = (range + noise.sample(rng)).max(0.0);
+                }
+                if let Some(noise) = &p.bearing_noise {
+                    let (se, ce) = noise.sample(rng).sin_cos();
+                    (c, s) = (c * ce - s * se, s * ce + c * se);
+                }
+                [range, c, s]
+            };
+            for j in 0..slots {
+                if j == i {
+                    continue;
+                }
+                let block = &mut row[layout.neighbour(ObsLayout::slot_of(i, j))];
+                let heard = j < n
+                    && self.active[j]
+                    && !(sensing.link_dropout > 0.0
+                        && self.rng.random::<f32>() < sensing.link_dropout);
+                if heard {
+                    let [range, c, s] = relative(self.centres[j], &mut self.rng);
+                    block.copy_from_slice(&[range, c, s, 1.0]);
+                } else {
+                    block.fill(0.0);
+                }
+            }
+            let dest = relative(self.destination, &mut self.rng);
+            row[layout.destination()].copy_from_slice(&dest);
+
+            let nearest = self.scan_nearest(i);
+            self.lidar_nearest[i] = nearest;
+            let lidar_block = match nearest {
+                Some(hit) => {
+                    let (s, c) = hit.bearing.sin_cos();
+                    [hit.distance, c, s]
+                }
+                None => [p.lidar.range(), 0.0, 0.0],
+            };
+            row[layout.lidar()].copy_from_slice(&lidar_block);
+        }
+        let sw = layout.shared_width();
+        for i in 0..slots {
+            let out = &mut shared[i * sw..(i + 1) * sw];
+            if active[i] == 0 {
+                out.fill(0.0);
+                continue;
+            }
+            out[..w].copy_from_slice(&obs[i * w..(i + 1) * w]);
+            let mut k = 1;
+            for j in (0..slots).filter(|&j| j != i) {
+                out[k * w..(k + 1) * w].copy_from_slice(&obs[j * w..(j + 1) * w]);
+                k += 1;
+            }
+        }
+    }
+
+    /// The targets agent i's lidar can see: obstacles within reach and the other active agents.
+    fn for_each_lidar_target(&self, i: usize, mut visit: impl FnMut(&Target)) {
+        let p = &*self.params;
+        let range = p.lidar.range();
+        self.obstacles
+            .for_each_near(self.centres[i], range, |c| visit(&Target::Circle(*c)));
+        for j in 0..self.vehicles.len() {
+            if j != i && self.active[j] {
+                visit(&Target::Body {
+                    centre: self.centres[j],
+                    heading: self.vehicles[j].theta,
+                    half_extents: p.half_extents,
+                });
+            }
+        }
+    }
+
+    fn scan_nearest(&self, i: usize) -> Option<NearestReturn> {
+        let p = &*self.params;
+        if p.lidar.rays() == 0 {
+            return None;
+        }
+        let mut nearest = Nearest::new(p.lidar.range());
+        let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
+        self.for_each_lidar_target(i, |t| {
+            p.lidar
+                .cast(origin, heading, t, &mut |ray, d| nearest.offer(ray, d))
+        });
+        nearest.get(&p.lidar)
+    }
+
+    /// Agent i's full scan: the distance of every ray (the range where nothing is hit).
+    pub fn scan(&self, i: usize) -> Vec<f32> {
+        let p = &*self.params;
+        let mut ranges = vec![p.lidar.range(); p.lidar.rays()];
+        let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
+        self.for_each_lidar_target(i, |t| {
+            p.lidar.cast(origin, heading, t, &mut |ray, d| {
+                ranges[ray] = ranges[ray].min(d)
+            })
+        });
+        ranges
+    }
+
+    /// The statistics of the episode so far (complete once a step returned an end).
+    pub fn episode_stats(&self) -> EpisodeStats {
+        self.episode
+            .finish(self.params.config.vehicle.dt, self.active_count())
+    }
+
+    pub fn params(&self) -> &Arc<WorldParams> {
+        &self.params
+    }
+
+    /// Decision steps taken in this episode.
+    pub fn t(&self) -> u32 {
+        self.t
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    pub fn level(&self) -> usize {
+        self.level
+    }
+
+    /// Number of agents present at the episode start, N.
+    pub fn agents(&self) -> usize {
+        self.vehicles.len()
+    }
+
+    pub fn vehicle(&self, i: usize) -> &VehicleState {
+        &self.vehicles[i]
+    }
+
+    /// The body centre of agent i.
+    pub fn centre(&self, i: usize) -> [f32; 2] {
+        self.centres[i]
+    }
+
+    pub fn is_active(&self, i: usize) -> bool {
+        self.active[i]
+    }
+
+    pub fn is_frozen(&self, i: usize) -> bool {
+        self.frozen[i]
+    }
+
+    pub fn active_count(&self) -> usize {
+        self.active.iter().filter(|&&a| a).count()
+    }
+
+    pub fn destination(&self) -> [f32; 2] {
+        self.destination
+    }
+
+    pub fn obstacles(&self) -> &[Circle] {
+        self.obstacles.circles()
+    }
+
+    /// Agent i's reward of the last step, by component.
+    pub fn reward(&self, i: usize) -> RewardParts {
+        self.rewards[i]
+    }
+
+    /// Agent i's collisions in the last step.
+    pub fn collisions(&self, i: usize) -> u32 {
+        self.collisions[i]
+    }
+
+    /// Agent i's last action.
+    pub fn last_action(&self, i: usize) -> u32 {
+        self.last_actions[i]
+    }
+
+    /// Agent i's shortest lidar return at its last observation.
+    pub fn lidar_nearest(&self, i: usize) -> Option<NearestReturn> {
+        self.lidar_nearest[i]
+    }
+
+    /// E(p, q) of the active agents, m².
+    pub fn formation_error(&self) -> f64 {
+        self.formation_error
+    }
+
+    /// E/G.
+    pub fn normalized_formation_error(&self) -> f64 {
+        self.formation_error / self.formation_scale
+    }
+
+    /// The ideal formation of the team as it is now.
+    pub fn ideal(&self) -> Option<&IdealFormation> {
+        self.params.ideal(self.active_count())
+    }
+
+    /// Whether the last step changed the ideal formation (an agent left).
+    pub fn ideal_changed(&self) -> bool {
+        self.ideal_changed
+    }
+
+    /// Centres of the active agents, in index order (the p of E(p, q)).
+    pub fn active_positions(&self) -> Vec<[f64; 2]> {
+        (0..self.vehicles.len())
+            .filter(|&i| self.active[i])
+            .map(|i| [self.centres[i][0] as f64, self.centres[i][1] as f64])
+            .collect()
+    }
+}
+
+/// Surface gap between two shapes, 0 when they overlap.
+fn gap(pose_a: &Pose, a: &dyn Shape, pose_b: &Pose, b: &dyn Shape) -> f32 {
+    parry2d::query::distance(pose_a, a, pose_b, b)
+        .expect("parry2d implements distance between balls and cuboids")
+        .distance
+}

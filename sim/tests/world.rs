@@ -1,0 +1,525 @@
+//! The world as a whole: observations, rewards, disconnections, determinism, buffer layout and
+//! configuration errors.
+
+use std::f32::consts::PI;
+use std::sync::Arc;
+
+use sim::config::{ScheduledDisconnection, SimConfig};
+use sim::controller::ObservationBuffers;
+use sim::kinematics::VehicleState;
+use sim::lidar::Circle;
+use sim::{Done, ObsLayout, StepBuffers, VecEnv, World, WorldParams};
+
+fn params(config: SimConfig) -> Arc<WorldParams> {
+    Arc::new(WorldParams::new(config).expect("valid configuration"))
+}
+
+fn observe(world: &mut World) -> ObservationBuffers {
+    let mut b = ObservationBuffers::for_world(world);
+    b.observe(world);
+    b
+}
+
+/// A scene with agents close enough to see each other and an obstacle in lidar range.
+fn scene() -> (Vec<VehicleState>, Vec<Circle>, [f32; 2]) {
+    let v = |x, y, theta| VehicleState {
+        x,
+        y,
+        theta,
+        v: 0.0,
+        steer: 0.0,
+    };
+    (
+        vec![
+            v(0.0, 0.0, 0.3),
+            v(1.2, 0.4, -1.0),
+            v(0.5, -1.1, 2.5),
+            v(-0.9, 0.8, -2.9),
+        ],
+        vec![
+            Circle {
+                centre: [0.8, 1.3],
+                radius: 0.3,
+            },
+            Circle {
+                centre: [-1.0, -1.0],
+                radius: 0.45,
+            },
+        ],
+        [30.0, 4.0],
+    )
+}
+
+fn transform(p: [f32; 2], phi: f32, t: [f32; 2]) -> [f32; 2] {
+    let (s, c) = phi.sin_cos();
+    [c * p[0] - s * p[1] + t[0], s * p[0] + c * p[1] + t[1]]
+}
+
+#[test]
+fn relative_observations_are_unchanged_when_the_world_is_rotated_and_translated() {
+    let config = SimConfig {
+        lidar: sim::config::LidarConfig {
+            rays: 360,
+            range: 2.0,
+        },
+        ..SimConfig::default()
+    };
+    let p = params(config);
+    let (vehicles, obstacles, destination) = scene();
+    let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
+    world.place(&vehicles, &obstacles, destination).unwrap();
+    let before = observe(&mut world);
+
+    let (phi, t) = (1.234f32, [-17.0f32, 42.0f32]);
+    let moved: Vec<VehicleState> = vehicles
+        .iter()
+        .map(|s| {
+            let [x, y] = transform([s.x, s.y], phi, t);
+            VehicleState {
+                x,
+                y,
+                theta: sim::kinematics::wrap_angle(s.theta + phi),
+                ..*s
+            }
+        })
+        .collect();
+    let moved_obstacles: Vec<Circle> = obstacles
+        .iter()
+        .map(|c| Circle {
+            centre: transform(c.centre, phi, t),
+            radius: c.radius,
+        })
+        .collect();
+    let mut rotated = World::new(p, 0, 1).unwrap();
+    rotated
+        .place(&moved, &moved_obstacles, transform(destination, phi, t))
+        .unwrap();
+    let after = observe(&mut rotated);
+
+    let layout = world.params().layout;
+    for (k, (a, b)) in before.obs.iter().zip(&after.obs).enumerate() {
+        assert!(
+            (a - b).abs() < 2e-4,
+            "obs[{k}] (agent {}, offset {}): {a} vs {b}",
+            k / layout.width(),
+            k % layout.width()
+        );
+    }
+    assert!((world.formation_error() - rotated.formation_error()).abs() < 1e-4);
+    // The scene was built so that every agent sees something on its lidar.
+    for i in 0..4 {
+        assert!(
+            world.lidar_nearest(i).is_some(),
+            "agent {i} should see a neighbour or an obstacle"
+        );
+    }
+}
+
+#[test]
+fn observation_holds_range_and_bearing_in_the_agents_frame() {
+    let p = params(SimConfig::default());
+    let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
+    let v = |x, y, theta| VehicleState {
+        x,
+        y,
+        theta,
+        v: 0.0,
+        steer: 0.0,
+    };
+    // Agent 0 at the origin facing +y; agent 1 three metres to its right (at +x).
+    world
+        .place(
+            &[
+                v(0.0, 0.0, PI / 2.0),
+                v(3.0, 0.0, 0.0),
+                v(0.0, 5.0, 0.0),
+                v(-4.0, 0.0, 0.0),
+            ],
+            &[],
+            [0.0, -10.0],
+        )
+        .unwrap();
+    let b = observe(&mut world);
+    let layout = p.layout;
+    let row = &b.obs[..layout.width()];
+    let n1 = &row[layout.neighbour(ObsLayout::slot_of(0, 1))];
+    assert!(
+        (n1[0] - 3.0).abs() < 1e-6
+            && (n1[1] - 0.0).abs() < 1e-6
+            && (n1[2] + 1.0).abs() < 1e-6
+            && n1[3] == 1.0
+    );
+    let n2 = &row[layout.neighbour(ObsLayout::slot_of(0, 2))];
+    assert!(
+        (n2[0] - 5.0).abs() < 1e-6 && (n2[1] - 1.0).abs() < 1e-6,
+        "straight ahead: {n2:?}"
+    );
+    let dest = &row[layout.destination()];
+    assert!(
+        (dest[0] - 10.0).abs() < 1e-6 && (dest[1] + 1.0).abs() < 1e-6,
+        "straight behind: {dest:?}"
+    );
+    let lidar = &row[layout.lidar()];
+    assert_eq!(lidar, &[2.0, 0.0, 0.0], "nothing within 2 m");
+}
+
+#[test]
+fn rewards_follow_equations_three_to_five() {
+    let config = SimConfig::default();
+    let (alpha, beta) = (config.reward.alpha, config.reward.beta);
+    let p = params(config);
+    let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
+    let v = |x, y| VehicleState {
+        x,
+        y,
+        theta: 0.0,
+        v: 0.0,
+        steer: 0.0,
+    };
+    // Agents 0 and 1 overlap; the others stand apart. All drive forward (action 1) for one step.
+    world
+        .place(
+            &[v(0.0, 0.0), v(0.1, 0.0), v(0.0, 3.0), v(3.0, 3.0)],
+            &[],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    let before: Vec<f32> = (0..4).map(|i| 40.0 - world.centre(i)[0]).collect();
+    world.step(&[1, 1, 1, 1], 0).unwrap();
+    let e_over_g = world.normalized_formation_error() as f32;
+    for i in 0..4 {
+        let r = world.reward(i);
+        let c = world.centre(i);
+        let d = (40.0 - c[0]).hypot(c[1]);
+        let distance_before = (before[i].powi(2) + world.centre(i)[1].powi(2)).sqrt();
+        assert!((r.form + e_over_g).abs() < 1e-6);
+        assert!(
+            (r.navi - (distance_before - d)).abs() < 1e-5,
+            "agent {i}: {} vs {}",
+            r.navi,
+            distance_before - d
+        );
+        let expected_collisions = if i < 2 { 1.0 } else { 0.0 };
+        assert_eq!(r.avoid, -expected_collisions, "agent {i}");
+        assert!((r.total - (r.form + alpha * r.navi + beta * r.avoid)).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn scheduled_disconnection_masks_the_agent_and_switches_the_ideal_formation() {
+    let config = SimConfig {
+        agents: 5,
+        disconnection: sim::config::DisconnectionConfig {
+            schedule: vec![
+                ScheduledDisconnection { step: 3, agent: 2 },
+                ScheduledDisconnection { step: 6, agent: 0 },
+            ],
+            ..Default::default()
+        },
+        ..SimConfig::default()
+    };
+    let p = params(config);
+    let mut world = World::new(Arc::clone(&p), 0, 7).unwrap();
+    let layout = p.layout;
+    let mut b = observe(&mut world);
+    for t in 0..8u32 {
+        world.step(&[1; 5], 0).unwrap();
+        b.observe(&mut world);
+        let expected_team = match t + 1 {
+            0..=3 => 5,
+            4..=6 => 4,
+            _ => 3,
+        };
+        assert_eq!(world.active_count(), expected_team, "after step {}", t + 1);
+        assert_eq!(world.ideal().unwrap().len(), expected_team);
+        assert_eq!(world.ideal_changed(), t == 3 || t == 6);
+    }
+    assert_eq!(b.active, vec![0, 1, 0, 1, 1]);
+    assert!(
+        b.obs[2 * layout.width()..3 * layout.width()]
+            .iter()
+            .all(|&x| x == 0.0),
+        "the slot is zeroed"
+    );
+    let seen_by_1 = &b.obs[layout.width()..2 * layout.width()];
+    assert!(
+        seen_by_1[layout.neighbour(ObsLayout::slot_of(1, 2))]
+            .iter()
+            .all(|&x| x == 0.0)
+    );
+    assert_eq!(
+        seen_by_1[layout.neighbour(ObsLayout::slot_of(1, 3))][3],
+        1.0
+    );
+    assert_eq!(world.reward(2).total, 0.0);
+}
+
+fn run_vec_env(
+    threads: usize,
+    config: &SimConfig,
+    steps: usize,
+) -> (
+    Vec<f32>,
+    Vec<f32>,
+    Vec<f32>,
+    Vec<u8>,
+    Vec<sim::EpisodeStats>,
+) {
+    let p = params(config.clone());
+    let mut env = VecEnv::new(p, 13, 2, 99, threads).unwrap();
+    let (o, s, r, d) = env.buffer_lengths();
+    let (mut obs, mut shared, mut rewards) =
+        (vec![f32::NAN; o], vec![f32::NAN; s], vec![f32::NAN; r]);
+    let (mut active, mut dones) = (vec![7u8; r], vec![7u8; d]);
+    let (mut all_rewards, mut all_dones, mut stats) = (Vec::new(), Vec::new(), Vec::new());
+    let mut x = 12345u64;
+    for _ in 0..steps {
+        let actions: Vec<u32> = (0..r)
+            .map(|_| {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((x >> 33) % 7) as u32
+            })
+            .collect();
+        let out = StepBuffers {
+            obs: &mut obs,
+            shared_obs: &mut shared,
+            rewards: &mut rewards,
+            active: &mut active,
+            dones: &mut dones,
+        };
+        env.step(&actions, out).unwrap();
+        all_rewards.extend_from_slice(&rewards);
+        all_dones.extend_from_slice(&dones);
+        stats.extend(env.drain_finished());
+    }
+    (obs, shared, all_rewards, all_dones, stats)
+}
+
+#[test]
+fn same_seed_gives_the_same_trajectory_whatever_the_thread_count() {
+    let config = SimConfig {
+        scenario: sim::config::ScenarioConfig {
+            episode_length: 40,
+            ..Default::default()
+        },
+        sensing: sim::config::SensingConfig {
+            range_noise_std: 0.05,
+            bearing_noise_std: 0.03,
+            link_dropout: 0.1,
+        },
+        ..SimConfig::default()
+    };
+    let one = run_vec_env(1, &config, 120);
+    let two = run_vec_env(2, &config, 120);
+    assert_eq!(one.0, two.0, "observations");
+    assert_eq!(one.1, two.1, "shared observations");
+    assert_eq!(one.2, two.2, "rewards");
+    assert_eq!(one.3, two.3, "dones");
+    assert_eq!(one.4, two.4, "episode statistics");
+    assert_eq!(
+        one.4.len(),
+        13 * 3,
+        "every env finished three 40-step episodes"
+    );
+    assert!(one.3.iter().any(|&d| d == Done::Truncated as u8));
+}
+
+#[test]
+fn every_slot_of_the_output_buffers_is_written() {
+    // Two absent slots (N = 3 of N_max = 5) must be written too: zeros, not leftovers.
+    let config = SimConfig {
+        agents: 3,
+        max_agents: Some(5),
+        ..SimConfig::default()
+    };
+    let (obs, shared, rewards, dones, _) = run_vec_env(2, &config, 1);
+    assert!(obs.iter().all(|x| x.is_finite()), "observations");
+    assert!(shared.iter().all(|x| x.is_finite()), "shared observations");
+    assert!(rewards.iter().all(|x| x.is_finite()), "rewards");
+    assert!(dones.iter().all(|&d| d <= 2), "dones");
+    let layout = ObsLayout::new(5);
+    for env in 0..13 {
+        for slot in 3..5 {
+            let row = (env * 5 + slot) * layout.width();
+            assert!(obs[row..row + layout.width()].iter().all(|&x| x == 0.0));
+        }
+    }
+}
+
+#[test]
+fn a_bad_action_is_an_error_naming_env_agent_and_value_and_nothing_moves() {
+    let p = params(SimConfig::default());
+    let mut env = VecEnv::new(p, 3, 0, 5, 1).unwrap();
+    let (o, s, r, d) = env.buffer_lengths();
+    let (mut obs, mut shared, mut rewards, mut active, mut dones) = (
+        vec![0.0; o],
+        vec![0.0; s],
+        vec![0.0; r],
+        vec![0; r],
+        vec![0; d],
+    );
+    let before: Vec<[f32; 2]> = env.worlds().iter().map(|w| w.centre(0)).collect();
+    let mut actions = vec![1u32; r];
+    actions[2 * 4 + 3] = 99;
+    let out = StepBuffers {
+        obs: &mut obs,
+        shared_obs: &mut shared,
+        rewards: &mut rewards,
+        active: &mut active,
+        dones: &mut dones,
+    };
+    let err = env.step(&actions, out).unwrap_err().to_string();
+    assert!(
+        err.contains("action 99") && err.contains("env 2") && err.contains("agent 3"),
+        "{err}"
+    );
+    let after: Vec<[f32; 2]> = env.worlds().iter().map(|w| w.centre(0)).collect();
+    assert_eq!(before, after);
+}
+
+#[test]
+fn a_buffer_of_the_wrong_length_is_an_error_naming_it() {
+    let p = params(SimConfig::default());
+    let mut env = VecEnv::new(p, 2, 0, 5, 1).unwrap();
+    let (o, s, r, d) = env.buffer_lengths();
+    let (mut obs, mut shared, mut rewards, mut active, mut dones) = (
+        vec![0.0; o - 1],
+        vec![0.0; s],
+        vec![0.0; r],
+        vec![0; r],
+        vec![0; d],
+    );
+    let out = StepBuffers {
+        obs: &mut obs,
+        shared_obs: &mut shared,
+        rewards: &mut rewards,
+        active: &mut active,
+        dones: &mut dones,
+    };
+    let err = env.step(&vec![0; r], out).unwrap_err().to_string();
+    assert!(
+        err.contains("`obs`") && err.contains(&format!("{o}")),
+        "{err}"
+    );
+}
+
+#[test]
+fn obstacles_follow_the_curriculum_density_and_keep_clear_of_spawn_and_goal() {
+    let config = SimConfig::default();
+    let s = config.scenario.clone();
+    let p = params(config.clone());
+    for level in 0..5 {
+        let world = World::new(Arc::clone(&p), level, 3).unwrap();
+        let region = world.obstacle_region();
+        let area = (region[2] - region[0]) * (region[3] - region[1]);
+        let expected = (config.curriculum.densities[level] * area).round() as usize;
+        assert_eq!(world.obstacles().len(), expected, "level {level}");
+        for c in world.obstacles() {
+            assert!(
+                c.centre[0].abs().max(c.centre[1].abs())
+                    >= s.spawn_half_extent + s.obstacle_clearance
+            );
+            let dest = world.destination();
+            assert!((c.centre[0] - dest[0]).hypot(c.centre[1] - dest[1]) >= s.obstacle_clearance);
+            assert!((s.obstacle_radius[0]..=s.obstacle_radius[1]).contains(&c.radius));
+        }
+    }
+}
+
+#[test]
+fn freezing_stops_a_crashed_vehicle_for_the_rest_of_the_episode() {
+    let mut config = SimConfig::default();
+    config.vehicle.on_collision = sim::config::CollisionResponse::Freeze;
+    let p = params(config);
+    let mut world = World::new(p, 0, 1).unwrap();
+    let v = |x, y| VehicleState {
+        x,
+        y,
+        theta: 0.0,
+        v: 0.0,
+        steer: 0.0,
+    };
+    world
+        .place(
+            &[v(0.0, 0.0), v(0.5, 0.0), v(0.0, 3.0), v(3.0, 3.0)],
+            &[Circle {
+                centre: [0.45, 0.0],
+                radius: 0.2,
+            }],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    world.step(&[1; 4], 0).unwrap();
+    assert!(world.is_frozen(1) && world.collisions(1) > 0);
+    let stuck = world.centre(1);
+    world.step(&[1; 4], 0).unwrap();
+    assert_eq!(world.centre(1), stuck);
+    assert!(!world.is_frozen(2));
+}
+
+mod config_errors {
+    use sim::SimConfig;
+
+    fn error_of(toml: &str) -> String {
+        SimConfig::from_toml_str(toml, "test.toml")
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn an_unknown_key_is_named() {
+        let e = error_of("[lidar]\nrays = 60\nbeams = 12\n");
+        assert!(e.contains("beams"), "{e}");
+    }
+
+    #[test]
+    fn a_negative_radius_is_named_with_its_value() {
+        let e = error_of("[scenario]\nobstacle_radius = [-0.1, 0.5]\n");
+        assert!(
+            e.contains("scenario.obstacle_radius") && e.contains("-0.1"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_formation_with_fewer_points_than_agents_is_refused() {
+        let e = error_of(
+            "agents = 4\n[formation]\nshape = \"points\"\npoints = [[0, 0], [1, 0], [0, 1]]\n",
+        );
+        assert!(
+            e.contains("formation.points") && e.contains("3 points") && e.contains("agents = 4"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn an_action_row_outside_the_limits_is_refused() {
+        let e = error_of("[vehicle]\nactions = [[0, 0], [1.5, 0]]\n");
+        assert!(
+            e.contains("vehicle.actions[1][0]") && e.contains("1.5"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_level_beyond_the_curriculum_is_refused() {
+        let e = error_of("[scenario]\nlevel = 7\n");
+        assert!(e.contains("scenario.level") && e.contains('7'), "{e}");
+    }
+
+    #[test]
+    fn every_shipped_preset_is_valid() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|x| x == "toml") {
+                SimConfig::from_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                seen += 1;
+            }
+        }
+        assert!(seen >= 3, "configs/ holds the presets");
+    }
+}

@@ -1,0 +1,201 @@
+//! The `relform` binary end to end: what a user runs from the README.
+//!
+//! One `mod` per subcommand; each test runs the real binary in its own temporary directory.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn relform() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_relform-under-test"))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relform-test-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn repo(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
+}
+
+mod sim {
+    use super::*;
+
+    #[test]
+    fn sim_writes_a_trace_with_the_documented_keys_and_pictures() {
+        let dir = scratch("trace");
+        let (trace, gif, frame) = (dir.join("t.jsonl"), dir.join("e.gif"), dir.join("f.svg"));
+        let out = relform()
+            .args(["sim", "--config"])
+            .arg(repo("configs/mpe-5-adaptation.toml"))
+            .args(["--level", "2", "--episodes", "2", "--seed", "11", "--trace"])
+            .arg(&trace)
+            .arg("--render")
+            .arg(&gif)
+            .arg("--frame")
+            .arg(&frame)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+
+        let lines: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let episodes: Vec<&serde_json::Value> =
+            lines.iter().filter(|l| l["type"] == "episode").collect();
+        assert_eq!(episodes.len(), 2);
+        let e = episodes[0];
+        for key in [
+            "seed",
+            "level",
+            "obstacle_density",
+            "obstacle_region",
+            "kinematics",
+            "agent_body",
+            "margins",
+            "lidar",
+            "alpha",
+            "beta",
+            "ideal",
+            "obstacles",
+            "destination",
+        ] {
+            assert!(!e[key].is_null(), "episode line lacks `{key}`");
+        }
+        for key in ["wheelbase", "v_max", "steer_max", "dt", "substeps"] {
+            assert!(e["kinematics"][key].is_number(), "kinematics lacks `{key}`");
+        }
+        assert_eq!(e["seed"], 11);
+        assert_eq!(e["level"], 2);
+        assert_eq!(e["ideal"].as_array().unwrap().len(), 5);
+        assert!(
+            !e["obstacles"].as_array().unwrap().is_empty(),
+            "level 2 has obstacles"
+        );
+
+        let steps: Vec<&serde_json::Value> = lines.iter().filter(|l| l["type"] == "step").collect();
+        // Two 500-step episodes, each with its t = 0 line.
+        assert_eq!(steps.len(), 2 * 501);
+        let s = steps[1];
+        for key in [
+            "t",
+            "formation_error",
+            "formation_error_normalized",
+            "agents",
+        ] {
+            assert!(!s[key].is_null(), "step line lacks `{key}`");
+        }
+        let a = &s["agents"][0];
+        for key in [
+            "id",
+            "x",
+            "y",
+            "theta",
+            "v",
+            "steer",
+            "active",
+            "action",
+            "reward",
+            "collisions",
+        ] {
+            assert!(!a[key].is_null(), "agent entry lacks `{key}`");
+        }
+        for key in ["form", "navi", "avoid", "total"] {
+            assert!(a["reward"][key].is_number());
+        }
+        // The schedule disconnects agent 4 at step 144: the line of t = 145 carries the new ideal.
+        let after = steps.iter().find(|s| s["t"] == 145).unwrap();
+        assert_eq!(after["ideal"].as_array().unwrap().len(), 4);
+        assert_eq!(after["agents"][4]["active"], false);
+
+        let gif_bytes = std::fs::read(&gif).unwrap();
+        assert_eq!(&gif_bytes[..3], b"GIF");
+        let svg = std::fs::read_to_string(&frame).unwrap();
+        assert!(svg.contains("<svg") && svg.contains("polygon"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn sim_refuses_an_unknown_config_key_naming_it() {
+        let dir = scratch("badkey");
+        let config = dir.join("bad.toml");
+        std::fs::write(&config, "agents = 4\n[lidar]\nray_count = 12\n").unwrap();
+        let out = relform()
+            .args(["sim", "--config"])
+            .arg(&config)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("ray_count"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn sim_refuses_an_unknown_controller() {
+        let out = relform()
+            .args(["sim", "--controller", "telepathy"])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("telepathy"));
+    }
+}
+
+mod bench {
+    use super::*;
+
+    #[test]
+    fn bench_sim_prints_one_json_object_per_measurement_with_the_documented_keys() {
+        let out = relform()
+            .args([
+                "bench",
+                "sim",
+                "--envs",
+                "1,8",
+                "--threads",
+                "1,2",
+                "--seconds",
+                "0.05",
+                "--rays",
+                "12",
+                "--level",
+                "1",
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 4);
+        for l in &lines {
+            for key in [
+                "agents",
+                "rays",
+                "level",
+                "envs",
+                "threads",
+                "env_steps_per_s",
+                "agent_steps_per_s",
+            ] {
+                assert!(!l[key].is_null(), "missing `{key}` in {l}");
+            }
+            assert_eq!(l["rays"], 12);
+            assert!(l["env_steps_per_s"].as_f64().unwrap() > 0.0);
+        }
+    }
+}
