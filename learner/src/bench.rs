@@ -33,7 +33,8 @@ pub struct SimBenchArgs {
     /// Comma-separated thread counts.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub threads: Vec<usize>,
-    /// Seconds of timed stepping per measurement (after a warm-up of a quarter of it).
+    /// Seconds of timed stepping per measurement (after a warm-up of a quarter of it), split
+    /// into `WINDOWS` windows whose median is reported.
     #[arg(long, default_value_t = 2.0)]
     pub seconds: f64,
 }
@@ -48,6 +49,10 @@ struct SimBenchLine {
     env_steps_per_s: f64,
     agent_steps_per_s: f64,
 }
+
+/// Timing windows per measurement; the median window is reported, so a moment of load from
+/// elsewhere on the machine does not move the figure.
+const WINDOWS: usize = 5;
 
 /// Distinct pre-drawn action rows cycled through while timing, so drawing random numbers is not
 /// part of the measurement.
@@ -92,8 +97,15 @@ pub fn sim(args: &SimBenchArgs) -> anyhow::Result<()> {
                 Ok((steps, start.elapsed()))
             };
             run_for(Duration::from_secs_f64(args.seconds / 4.0))?;
-            let (steps, elapsed) = run_for(Duration::from_secs_f64(args.seconds))?;
-            let env_steps_per_s = (steps * envs as u64) as f64 / elapsed.as_secs_f64();
+            let mut rates = (0..WINDOWS)
+                .map(|_| {
+                    let (steps, elapsed) =
+                        run_for(Duration::from_secs_f64(args.seconds / WINDOWS as f64))?;
+                    Ok((steps * envs as u64) as f64 / elapsed.as_secs_f64())
+                })
+                .collect::<anyhow::Result<Vec<f64>>>()?;
+            rates.sort_by(f64::total_cmp);
+            let env_steps_per_s = rates[WINDOWS / 2];
             let line = SimBenchLine {
                 agents: args.agents,
                 rays: args.rays,

@@ -68,10 +68,8 @@ pub(crate) fn run(args: &SimArgs) -> anyhow::Result<()> {
             }
             Ok(())
         })?;
-        if k == 0 {
-            if let Some(frame) = &args.frame {
-                save_frame(&world, frame)?;
-            }
+        if let Some(frame) = args.frame.as_ref().filter(|_| k == 0) {
+            save_frame(&world, frame)?;
         }
         println!("{}", serde_json::to_string(&stats)?);
     }

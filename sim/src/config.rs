@@ -380,11 +380,6 @@ impl SimConfig {
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
-    /// The resolved configuration as TOML (what a run directory records).
-    pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("a SimConfig always serializes to TOML")
-    }
-
     /// Observation slots N_max.
     pub fn slots(&self) -> usize {
         self.max_agents.unwrap_or(self.agents)

@@ -27,6 +27,9 @@ use crate::observation::ObsLayout;
 use crate::stats::EpisodeStats;
 use crate::world::{StepOutcome, World, WorldParams};
 
+/// Fewest envs a pool thread steps as one task (splitting finer costs more than it balances).
+const MIN_ENVS_PER_TASK: usize = 32;
+
 /// The `dones` value of an env after a step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u8)]
@@ -188,7 +191,9 @@ impl VecEnv {
             .zip(out.rewards.par_chunks_mut(slots))
             .zip(out.active.par_chunks_mut(slots))
             .zip(out.dones.par_iter_mut())
-            .enumerate();
+            .enumerate()
+            // An env step is a microsecond: hand threads batches, not single envs.
+            .with_min_len(MIN_ENVS_PER_TASK);
         let run = move || {
             work.try_for_each(
                 |(

@@ -618,10 +618,9 @@ impl World {
                 continue;
             }
             out[..w].copy_from_slice(&obs[i * w..(i + 1) * w]);
-            let mut k = 1;
-            for j in (0..slots).filter(|&j| j != i) {
-                out[k * w..(k + 1) * w].copy_from_slice(&obs[j * w..(j + 1) * w]);
-                k += 1;
+            let others = (0..slots).filter(|&j| j != i);
+            for (block, j) in out[w..].chunks_exact_mut(w).zip(others) {
+                block.copy_from_slice(&obs[j * w..(j + 1) * w]);
             }
         }
     }

@@ -164,6 +164,47 @@ fn observation_holds_range_and_bearing_in_the_agents_frame() {
 }
 
 #[test]
+fn the_lidar_sees_other_agents_bodies() {
+    let p = params(SimConfig::default());
+    let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
+    let v = |x, y, theta| VehicleState {
+        x,
+        y,
+        theta,
+        v: 0.0,
+        steer: 0.0,
+    };
+    // Agent 1's 0.2 m box sits 1.5 m straight ahead of agent 0: its near face is 1.4 m away.
+    world
+        .place(
+            &[
+                v(0.0, 0.0, 0.0),
+                v(1.5, 0.0, 0.0),
+                v(-10.0, 10.0, 0.0),
+                v(10.0, -10.0, 0.0),
+            ],
+            &[],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    let b = observe(&mut world);
+    let hit = world.lidar_nearest(0).expect("agent 1 is within range");
+    assert!(
+        (hit.distance - 1.4).abs() < 1e-5 && hit.bearing.abs() < 1e-6,
+        "{hit:?}"
+    );
+    // Agent 1 sees agent 0 straight behind it.
+    let back = world.lidar_nearest(1).unwrap();
+    assert!(
+        (back.distance - 1.4).abs() < 1e-5 && (back.bearing.abs() - PI).abs() < 1e-5,
+        "{back:?}"
+    );
+    assert!(world.lidar_nearest(2).is_none());
+    let lidar = &b.obs[p.layout.lidar()];
+    assert!((lidar[0] - 1.4).abs() < 1e-5 && (lidar[1] - 1.0).abs() < 1e-6);
+}
+
+#[test]
 fn rewards_follow_equations_three_to_five() {
     let config = SimConfig::default();
     let (alpha, beta) = (config.reward.alpha, config.reward.beta);
@@ -184,14 +225,15 @@ fn rewards_follow_equations_three_to_five() {
             [40.0, 0.0],
         )
         .unwrap();
-    let before: Vec<f32> = (0..4).map(|i| 40.0 - world.centre(i)[0]).collect();
+    let before: Vec<f32> = (0..4)
+        .map(|i| (40.0 - world.centre(i)[0]).hypot(world.centre(i)[1]))
+        .collect();
     world.step(&[1, 1, 1, 1], 0).unwrap();
     let e_over_g = world.normalized_formation_error() as f32;
-    for i in 0..4 {
+    for (i, distance_before) in before.into_iter().enumerate() {
         let r = world.reward(i);
         let c = world.centre(i);
         let d = (40.0 - c[0]).hypot(c[1]);
-        let distance_before = (before[i].powi(2) + world.centre(i)[1].powi(2)).sqrt();
         assert!((r.form + e_over_g).abs() < 1e-6);
         assert!(
             (r.navi - (distance_before - d)).abs() < 1e-5,
@@ -254,24 +296,40 @@ fn scheduled_disconnection_masks_the_agent_and_switches_the_ideal_formation() {
     assert_eq!(world.reward(2).total, 0.0);
 }
 
-fn run_vec_env(
-    threads: usize,
-    config: &SimConfig,
-    steps: usize,
-) -> (
-    Vec<f32>,
-    Vec<f32>,
-    Vec<f32>,
-    Vec<u8>,
-    Vec<sim::EpisodeStats>,
-) {
+/// Everything a run of [`run_vec_env`] wrote.
+#[derive(Debug, PartialEq)]
+struct Run {
+    obs: Vec<f32>,
+    shared: Vec<f32>,
+    rewards: Vec<f32>,
+    dones: Vec<u8>,
+    stats: Vec<sim::EpisodeStats>,
+}
+
+/// 13 envs at level 2 under seeded pseudo-random actions; buffers start as NaN (7 for the u8
+/// ones) so a slot that is never written shows.
+fn run_vec_env(threads: usize, config: &SimConfig, steps: usize) -> Run {
     let p = params(config.clone());
     let mut env = VecEnv::new(p, 13, 2, 99, threads).unwrap();
     let (o, s, r, d) = env.buffer_lengths();
     let (mut obs, mut shared, mut rewards) =
         (vec![f32::NAN; o], vec![f32::NAN; s], vec![f32::NAN; r]);
     let (mut active, mut dones) = (vec![7u8; r], vec![7u8; d]);
-    let (mut all_rewards, mut all_dones, mut stats) = (Vec::new(), Vec::new(), Vec::new());
+    let first = StepBuffers {
+        obs: &mut obs,
+        shared_obs: &mut shared,
+        rewards: &mut rewards,
+        active: &mut active,
+        dones: &mut dones,
+    };
+    env.observe(first).unwrap();
+    let mut run = Run {
+        obs: Vec::new(),
+        shared: Vec::new(),
+        rewards: Vec::new(),
+        dones: Vec::new(),
+        stats: Vec::new(),
+    };
     let mut x = 12345u64;
     for _ in 0..steps {
         let actions: Vec<u32> = (0..r)
@@ -290,11 +348,13 @@ fn run_vec_env(
             dones: &mut dones,
         };
         env.step(&actions, out).unwrap();
-        all_rewards.extend_from_slice(&rewards);
-        all_dones.extend_from_slice(&dones);
-        stats.extend(env.drain_finished());
+        run.rewards.extend_from_slice(&rewards);
+        run.dones.extend_from_slice(&dones);
+        run.stats.extend(env.drain_finished());
     }
-    (obs, shared, all_rewards, all_dones, stats)
+    run.obs = obs;
+    run.shared = shared;
+    run
 }
 
 #[test]
@@ -313,17 +373,17 @@ fn same_seed_gives_the_same_trajectory_whatever_the_thread_count() {
     };
     let one = run_vec_env(1, &config, 120);
     let two = run_vec_env(2, &config, 120);
-    assert_eq!(one.0, two.0, "observations");
-    assert_eq!(one.1, two.1, "shared observations");
-    assert_eq!(one.2, two.2, "rewards");
-    assert_eq!(one.3, two.3, "dones");
-    assert_eq!(one.4, two.4, "episode statistics");
+    assert_eq!(one.obs, two.obs, "observations");
+    assert_eq!(one.shared, two.shared, "shared observations");
+    assert_eq!(one.rewards, two.rewards, "rewards");
+    assert_eq!(one.dones, two.dones, "dones");
+    assert_eq!(one.stats, two.stats, "episode statistics");
     assert_eq!(
-        one.4.len(),
+        one.stats.len(),
         13 * 3,
         "every env finished three 40-step episodes"
     );
-    assert!(one.3.iter().any(|&d| d == Done::Truncated as u8));
+    assert!(one.dones.contains(&(Done::Truncated as u8)));
 }
 
 #[test]
@@ -334,7 +394,13 @@ fn every_slot_of_the_output_buffers_is_written() {
         max_agents: Some(5),
         ..SimConfig::default()
     };
-    let (obs, shared, rewards, dones, _) = run_vec_env(2, &config, 1);
+    let Run {
+        obs,
+        shared,
+        rewards,
+        dones,
+        ..
+    } = run_vec_env(2, &config, 1);
     assert!(obs.iter().all(|x| x.is_finite()), "observations");
     assert!(shared.iter().all(|x| x.is_finite()), "shared observations");
     assert!(rewards.iter().all(|x| x.is_finite()), "rewards");
