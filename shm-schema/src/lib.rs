@@ -1,5 +1,40 @@
-//! Shared-memory message layouts exchanged by relform's actor processes and its learner.
+//! The messages relform's actor processes and its learner exchange through iceoryx2 shared
+//! memory (DESIGN.md "Data flow"), one file per message:
 //!
-//! This crate is deliberately empty until the zero-copy transport lands: it will hold the
-//! `#[repr(C)]` rollout-chunk, weights and control messages and the single function that computes
-//! a chunk's section offsets from its dimensions (see `../shared/DESIGN.md`, "Data flow").
+//! - [`rollout_chunk`]: T steps × E envs × N_max agents of trajectory, written in place by an
+//!   actor, read in place by the learner; its sections sit at offsets computed by one function,
+//!   [`rollout_chunk::ChunkLayout::of`];
+//! - [`weights`]: a policy version and its parameters as one flat f32 blob (latest only);
+//! - [`control`]: curriculum level, mode, stop;
+//! - [`services`]: every service name, each scoped by the run id.
+//!
+//! This crate knows nothing of the simulator or the networks: only sizes, offsets and checks.
+
+pub mod control;
+mod error;
+pub mod rollout_chunk;
+pub mod services;
+pub mod weights;
+
+pub use error::{Error, Result};
+
+/// Version of every layout in this crate. Bump it whenever a header or a section changes, so a
+/// process of another build is refused by name instead of misreading memory.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Alignment of every payload and of every section inside one, in bytes (a cache line, and
+/// enough for any element type here).
+pub const ALIGNMENT: usize = 64;
+
+/// Refuses a message of another schema version, naming both.
+pub fn check_schema(found: u32, what: &'static str) -> Result<()> {
+    if found == SCHEMA_VERSION {
+        Ok(())
+    } else {
+        Err(Error::SchemaVersion {
+            what,
+            found,
+            expected: SCHEMA_VERSION,
+        })
+    }
+}
