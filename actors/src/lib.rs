@@ -1,9 +1,13 @@
-//! Everything that decides an action from what a vehicle sees.
-//!
-//! For now this is the uniformly random controller that `relform sim` drives episodes with; the
-//! policy network, the classic baselines (MPC, fuzzy control) and the actor process join it in
-//! later issues, all behind the same contract (`sim::Controller`).
+//! Everything that decides an action from what a vehicle sees: the policy network (the one
+//! definition the learner trains), the actor process that runs it over a `VecEnv` and streams
+//! rollout chunks through shared memory, and the random controller. The classic baselines join
+//! them behind the same contract (`sim::Controller`).
 
+pub mod actor;
+mod error;
+pub mod policy;
 mod random;
+pub mod rollout;
 
+pub use error::{Error, Result};
 pub use random::RandomController;

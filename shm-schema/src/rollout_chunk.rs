@@ -367,7 +367,7 @@ fn check_payload(len: usize, address: usize, layout: &ChunkLayout) -> Result<()>
             expected: layout.bytes,
         });
     }
-    if address % ALIGNMENT != 0 {
+    if !address.is_multiple_of(ALIGNMENT) {
         return Err(Error::Misaligned {
             what: WHAT,
             address,

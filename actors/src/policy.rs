@@ -1,0 +1,344 @@
+//! The actor and critic networks (paper §IV-A, Fig. 3): the one definition the actors execute
+//! and the learner trains.
+//!
+//! Each network is: input LayerNorm → 3 × (Linear(64) → ReLU → LayerNorm) → GRU(64) → LayerNorm
+//! → Linear head (the actor's action logits, the critic's one value), as in the MAPPO reference.
+//! The GRU follows the usual convention: r = σ(W_r x + U_r h + b_r), z = σ(W_z x + U_z h + b_z),
+//! n = tanh(W_n x + b_n + r ⊙ (U_n h + c_n)), h' = (1 − z) ⊙ n + z ⊙ h, with h multiplied by the
+//! episode mask (0 at an episode start) before the step.
+//!
+//! Parameters live in one ordered [`ParamSet`]: the flat f32 blob of a weights message is the
+//! concatenation of every parameter, row-major, in the order they are listed by
+//! [`ParamSet::names`] (actor first, then critic; within a network the layers in forward order,
+//! weight before bias). Layers use the `LayerNorm` composed from tensor ops, which carries
+//! gradients (candle-nn's fused one does not).
+
+use candle_core::{D, DType, Device, Tensor, Var};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+/// Width of every hidden layer and of the GRU (paper §IV-A).
+pub const HIDDEN: usize = 64;
+/// LayerNorm ε (PyTorch's default, which the MAPPO reference uses).
+const LAYER_NORM_EPS: f32 = 1e-5;
+
+/// The sizes a policy is built for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PolicyShape {
+    pub obs_width: usize,
+    pub shared_width: usize,
+    pub actions: usize,
+}
+
+/// Named parameters in definition order.
+#[derive(Debug, Default)]
+pub struct ParamSet {
+    names: Vec<String>,
+    vars: Vec<Var>,
+}
+
+impl ParamSet {
+    fn add(&mut self, name: String, init: Tensor) -> candle_core::Result<Tensor> {
+        let var = Var::from_tensor(&init)?;
+        let t = var.as_tensor().clone();
+        self.names.push(name);
+        self.vars.push(var);
+        Ok(t)
+    }
+
+    /// Parameter names, in blob order.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    /// The trainable variables, in blob order.
+    pub fn vars(&self) -> &[Var] {
+        &self.vars
+    }
+
+    /// Floats in the flat blob.
+    pub fn len(&self) -> usize {
+        self.vars.iter().map(|v| v.elem_count()).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.vars.is_empty()
+    }
+
+    /// Writes every parameter into `out` (length [`ParamSet::len`]), in blob order.
+    pub fn write_flat(&self, out: &mut [f32]) -> candle_core::Result<()> {
+        let mut at = 0;
+        for v in &self.vars {
+            let values = v.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            out[at..at + values.len()].copy_from_slice(&values);
+            at += values.len();
+        }
+        Ok(())
+    }
+
+    /// Loads every parameter from a flat blob (length [`ParamSet::len`]).
+    pub fn read_flat(&self, blob: &[f32]) -> candle_core::Result<()> {
+        if blob.len() != self.len() {
+            candle_core::bail!(
+                "weights blob has {} floats, the network has {}",
+                blob.len(),
+                self.len()
+            );
+        }
+        let mut at = 0;
+        for v in &self.vars {
+            let n = v.elem_count();
+            v.set(&Tensor::from_slice(
+                &blob[at..at + n],
+                v.shape(),
+                v.device(),
+            )?)?;
+            at += n;
+        }
+        Ok(())
+    }
+}
+
+/// Uniform(−1/√fan_in, 1/√fan_in) initialization from a seeded generator, so two processes
+/// that build the same network from the same seed hold the same parameters.
+struct Init {
+    rng: Pcg64Mcg,
+    device: Device,
+}
+
+impl Init {
+    fn uniform(&mut self, shape: &[usize], fan_in: usize) -> candle_core::Result<Tensor> {
+        let bound = 1.0 / (fan_in as f32).sqrt();
+        let n: usize = shape.iter().product();
+        let values: Vec<f32> = (0..n)
+            .map(|_| self.rng.random_range(-bound..bound))
+            .collect();
+        Tensor::from_vec(values, shape, &self.device)
+    }
+
+    fn constant(&self, shape: &[usize], value: f32) -> candle_core::Result<Tensor> {
+        Tensor::full(value, shape, &self.device)
+    }
+}
+
+struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    fn new(
+        params: &mut ParamSet,
+        init: &mut Init,
+        name: &str,
+        inp: usize,
+        out: usize,
+    ) -> candle_core::Result<Self> {
+        Ok(Linear {
+            weight: params.add(format!("{name}.weight"), init.uniform(&[out, inp], inp)?)?,
+            bias: params.add(format!("{name}.bias"), init.uniform(&[out], inp)?)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)
+    }
+}
+
+struct LayerNorm {
+    gain: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    fn new(
+        params: &mut ParamSet,
+        init: &Init,
+        name: &str,
+        width: usize,
+    ) -> candle_core::Result<Self> {
+        Ok(LayerNorm {
+            gain: params.add(format!("{name}.weight"), init.constant(&[width], 1.0)?)?,
+            bias: params.add(format!("{name}.bias"), init.constant(&[width], 0.0)?)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.gain, &self.bias, LAYER_NORM_EPS)
+    }
+}
+
+struct Gru {
+    input: Linear,
+    recurrent: Linear,
+}
+
+impl Gru {
+    fn new(
+        params: &mut ParamSet,
+        init: &mut Init,
+        name: &str,
+        width: usize,
+    ) -> candle_core::Result<Self> {
+        Ok(Gru {
+            input: Linear::new(params, init, &format!("{name}.input"), width, 3 * width)?,
+            recurrent: Linear::new(params, init, &format!("{name}.recurrent"), width, 3 * width)?,
+        })
+    }
+
+    /// One step; `mask` is (batch, 1), 0 where an episode starts.
+    fn step(&self, x: &Tensor, h: &Tensor, mask: &Tensor) -> candle_core::Result<Tensor> {
+        let h = h.broadcast_mul(mask)?;
+        let gi = self.input.forward(x)?.chunk(3, D::Minus1)?;
+        let gh = self.recurrent.forward(&h)?.chunk(3, D::Minus1)?;
+        let r = candle_nn::ops::sigmoid(&(&gi[0] + &gh[0])?)?;
+        let z = candle_nn::ops::sigmoid(&(&gi[1] + &gh[1])?)?;
+        let n = tanh(&(&gi[2] + (r * &gh[2])?)?)?;
+        // h' = (1 − z)·n + z·h = n + z·(h − n)
+        &n + (z * (h - &n)?)?
+    }
+}
+
+/// tanh through the vectorized sigmoid: tanh x = 2σ(2x) − 1 (candle's CPU tanh is scalar).
+fn tanh(x: &Tensor) -> candle_core::Result<Tensor> {
+    candle_nn::ops::sigmoid(&x.affine(2.0, 0.0)?)?.affine(2.0, -1.0)
+}
+
+/// One recurrent network: feature layers, GRU, head.
+pub struct RecurrentNet {
+    input_norm: LayerNorm,
+    layers: Vec<(Linear, LayerNorm)>,
+    gru: Gru,
+    gru_norm: LayerNorm,
+    head: Linear,
+}
+
+impl RecurrentNet {
+    fn new(
+        params: &mut ParamSet,
+        init: &mut Init,
+        name: &str,
+        inp: usize,
+        out: usize,
+    ) -> candle_core::Result<Self> {
+        let input_norm = LayerNorm::new(params, init, &format!("{name}.input_norm"), inp)?;
+        let mut layers = Vec::new();
+        let mut width = inp;
+        for k in 0..3 {
+            let linear = Linear::new(
+                params,
+                init,
+                &format!("{name}.layers.{k}.linear"),
+                width,
+                HIDDEN,
+            )?;
+            let norm = LayerNorm::new(params, init, &format!("{name}.layers.{k}.norm"), HIDDEN)?;
+            layers.push((linear, norm));
+            width = HIDDEN;
+        }
+        Ok(RecurrentNet {
+            input_norm,
+            layers,
+            gru: Gru::new(params, init, &format!("{name}.gru"), HIDDEN)?,
+            gru_norm: LayerNorm::new(params, init, &format!("{name}.gru_norm"), HIDDEN)?,
+            head: Linear::new(params, init, &format!("{name}.head"), HIDDEN, out)?,
+        })
+    }
+
+    /// One step for a batch: `x` (batch, in), `h` (batch, 64), `mask` (batch, 1) → (output, h').
+    pub fn step(
+        &self,
+        x: &Tensor,
+        h: &Tensor,
+        mask: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let mut y = self.input_norm.forward(x)?;
+        for (linear, norm) in &self.layers {
+            y = norm.forward(&linear.forward(&y)?.relu()?)?;
+        }
+        let h = self.gru.step(&y, h, mask)?;
+        let out = self.head.forward(&self.gru_norm.forward(&h)?)?;
+        Ok((out, h))
+    }
+}
+
+/// The actor (decentralized policy on one agent's observation) and the centralized critic.
+pub struct ActorCritic {
+    pub shape: PolicyShape,
+    pub actor: RecurrentNet,
+    pub critic: RecurrentNet,
+    pub params: ParamSet,
+    pub device: Device,
+}
+
+impl ActorCritic {
+    /// A freshly initialized pair, deterministic in `seed`.
+    pub fn new(shape: PolicyShape, seed: u64) -> candle_core::Result<Self> {
+        let device = Device::Cpu;
+        let mut init = Init {
+            rng: Pcg64Mcg::seed_from_u64(seed),
+            device: device.clone(),
+        };
+        let mut params = ParamSet::default();
+        let actor = RecurrentNet::new(
+            &mut params,
+            &mut init,
+            "actor",
+            shape.obs_width,
+            shape.actions,
+        )?;
+        let critic = RecurrentNet::new(&mut params, &mut init, "critic", shape.shared_width, 1)?;
+        Ok(ActorCritic {
+            shape,
+            actor,
+            critic,
+            params,
+            device,
+        })
+    }
+
+    /// A (rows, width) tensor from a row-major slice.
+    pub fn batch(&self, data: &[f32], rows: usize) -> candle_core::Result<Tensor> {
+        Tensor::from_slice(data, (rows, data.len() / rows.max(1)), &self.device)
+    }
+
+    /// (rows, 1) episode masks: 0.0 where `reset` is set.
+    pub fn masks(&self, reset: &[bool]) -> candle_core::Result<Tensor> {
+        let m: Vec<f32> = reset.iter().map(|&r| if r { 0.0 } else { 1.0 }).collect();
+        Tensor::from_vec(m, (reset.len(), 1), &self.device)
+    }
+}
+
+/// Log-probabilities over actions from logits (rows, actions).
+pub fn log_softmax(logits: &Tensor) -> candle_core::Result<Tensor> {
+    candle_nn::ops::log_softmax(logits, D::Minus1)
+}
+
+/// Samples one action per row from log-probabilities, returning (action, its log-probability).
+pub fn sample_actions(
+    log_probs: &[f32],
+    actions: usize,
+    rng: &mut Pcg64Mcg,
+    out_actions: &mut [u32],
+    out_log_probs: &mut [f32],
+) {
+    for (row, lp) in log_probs.chunks_exact(actions).enumerate() {
+        let u: f32 = rng.random();
+        let mut acc = 0.0;
+        let mut chosen = actions - 1;
+        for (k, &l) in lp.iter().enumerate() {
+            acc += l.exp();
+            if u < acc {
+                chosen = k;
+                break;
+            }
+        }
+        out_actions[row] = chosen as u32;
+        out_log_probs[row] = lp[chosen];
+    }
+}
+
+/// Zeros of shape (rows, HIDDEN), the state at an episode start.
+pub fn zero_state(rows: usize, device: &Device) -> candle_core::Result<Tensor> {
+    Tensor::zeros((rows, HIDDEN), DType::F32, device)
+}

@@ -1,0 +1,263 @@
+//! Collecting rollout chunks: a `VecEnv` and the policy write one chunk's sections in place.
+//!
+//! [`Collector::fill`] writes T steps into a [`ChunkViewMut`] — in the actor process that is
+//! the loaned shared-memory sample itself: `VecEnv::step` writes observations, rewards, dones and
+//! masks straight into the chunk's slices, and the policy writes actions, log-probs and values
+//! beside them. The only copies are the GRU states at the chunk start and the one observation
+//! that ends a chunk and starts the next (o_T of chunk k is o_0 of chunk k + 1), both a
+//! 1/(T + 1) fraction of the chunk or less. The same code runs in-process for tests, so a chunk
+//! that crossed shared memory can be compared with one made here.
+
+use candle_core::Tensor;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use shm_schema::rollout_chunk::{ChunkDims, ChunkViewMut, EpisodeRecord};
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use sim::{EpisodeStats, SimConfig, StepBuffers, VecEnv, WorldParams};
+
+use crate::error::Result;
+use crate::policy::{ActorCritic, HIDDEN, PolicyShape, log_softmax, sample_actions, zero_state};
+
+/// What one actor collects.
+#[derive(Debug, Clone)]
+pub struct CollectorSettings {
+    pub config: SimConfig,
+    /// E, environments of this actor.
+    pub envs: usize,
+    /// T, decision steps per chunk.
+    pub steps: usize,
+    /// Capacity of a chunk's episode section; more finished episodes wait for the next chunk.
+    pub max_episodes: usize,
+    /// Seed of this actor's environments and action sampling.
+    pub seed: u64,
+    /// Threads stepping the environments (a private pool, apart from candle's).
+    pub sim_threads: usize,
+}
+
+/// A policy's rollouts over one `VecEnv`, chunk after chunk.
+pub struct Collector {
+    env: VecEnv,
+    policy: ActorCritic,
+    rng: Pcg64Mcg,
+    dims: ChunkDims,
+    level: usize,
+    actor_h: Tensor,
+    critic_h: Tensor,
+    /// Rows whose episode starts at the next step (their GRU state is reset).
+    starts: Vec<bool>,
+    /// o_T of the last chunk, which is o_0 of the next: (obs, shared_obs, active).
+    carry: Option<(Vec<f32>, Vec<f32>, Vec<u8>)>,
+    pending_episodes: VecDeque<EpisodeStats>,
+}
+
+impl Collector {
+    /// The environments at their first observation and a policy of the given parameters.
+    pub fn new(settings: &CollectorSettings, policy_seed: u64) -> Result<Self> {
+        let level = settings.config.scenario.level;
+        let params = Arc::new(WorldParams::new(settings.config.clone())?);
+        let env = VecEnv::new(
+            params,
+            settings.envs,
+            level,
+            settings.seed,
+            settings.sim_threads,
+        )?;
+        let layout = env.layout();
+        let shape = PolicyShape {
+            obs_width: layout.width(),
+            shared_width: layout.shared_width(),
+            actions: env.params().actions.len(),
+        };
+        let policy = ActorCritic::new(shape, policy_seed)?;
+        let rows = settings.envs * layout.slots();
+        let dims = ChunkDims {
+            steps: settings.steps as u32,
+            envs: settings.envs as u32,
+            slots: layout.slots() as u32,
+            obs_width: shape.obs_width as u32,
+            shared_width: shape.shared_width as u32,
+            actions: shape.actions as u32,
+            hidden: HIDDEN as u32,
+            max_episodes: settings.max_episodes as u32,
+            flags: 0,
+        };
+        Ok(Collector {
+            actor_h: zero_state(rows, &policy.device)?,
+            critic_h: zero_state(rows, &policy.device)?,
+            env,
+            policy,
+            rng: Pcg64Mcg::seed_from_u64(settings.seed ^ 0x5eed_ac7e),
+            dims,
+            level,
+            starts: vec![true; rows],
+            carry: None,
+            pending_episodes: VecDeque::new(),
+        })
+    }
+
+    /// The dimensions of the chunks this collector writes.
+    pub fn dims(&self) -> ChunkDims {
+        self.dims
+    }
+
+    /// The policy (to load weights into).
+    pub fn policy(&self) -> &ActorCritic {
+        &self.policy
+    }
+
+    /// Sets the curriculum level of episodes started from now on.
+    pub fn set_level(&mut self, level: usize) -> Result<()> {
+        self.env.set_level(level)?;
+        self.level = level;
+        Ok(())
+    }
+
+    pub fn level(&self) -> usize {
+        self.level
+    }
+
+    /// Writes the next T steps into `chunk`; returns how many episode records it filled.
+    pub fn fill(&mut self, chunk: &mut ChunkViewMut<'_>) -> Result<usize> {
+        let d = self.dims;
+        let (t_max, rows) = (d.steps as usize, (d.envs * d.slots) as usize);
+        let (w, sw, e) = (
+            d.obs_width as usize,
+            d.shared_width as usize,
+            d.envs as usize,
+        );
+        let slots = d.slots as usize;
+
+        // o_0: the previous chunk's o_T, or the environments' first observation.
+        match &self.carry {
+            Some((obs, shared, active)) => {
+                chunk.obs[..rows * w].copy_from_slice(obs);
+                chunk.shared_obs[..rows * sw].copy_from_slice(shared);
+                chunk.active[..rows].copy_from_slice(active);
+            }
+            None => self.env.observe(StepBuffers {
+                obs: &mut chunk.obs[..rows * w],
+                shared_obs: &mut chunk.shared_obs[..rows * sw],
+                rewards: &mut chunk.rewards[..rows],
+                active: &mut chunk.active[..rows],
+                dones: &mut chunk.dones[..e],
+            })?,
+        }
+        chunk
+            .actor_hidden
+            .copy_from_slice(&self.masked_state(&self.actor_h)?);
+        chunk
+            .critic_hidden
+            .copy_from_slice(&self.masked_state(&self.critic_h)?);
+
+        for t in 0..t_max {
+            let obs_t = &chunk.obs[t * rows * w..(t + 1) * rows * w];
+            let shared_t = &chunk.shared_obs[t * rows * sw..(t + 1) * rows * sw];
+            let (log_probs, value) = self.policy_step(obs_t, shared_t, rows)?;
+            sample_actions(
+                &log_probs,
+                d.actions as usize,
+                &mut self.rng,
+                &mut chunk.actions[t * rows..(t + 1) * rows],
+                &mut chunk.log_probs[t * rows..(t + 1) * rows],
+            );
+            chunk.values[t * rows..(t + 1) * rows].copy_from_slice(&value);
+
+            let next = t + 1;
+            let (_, obs_next) = chunk.obs.split_at_mut(next * rows * w);
+            let (_, shared_next) = chunk.shared_obs.split_at_mut(next * rows * sw);
+            let (_, active_next) = chunk.active.split_at_mut(next * rows);
+            self.env.step(
+                &chunk.actions[t * rows..(t + 1) * rows],
+                StepBuffers {
+                    obs: &mut obs_next[..rows * w],
+                    shared_obs: &mut shared_next[..rows * sw],
+                    rewards: &mut chunk.rewards[t * rows..(t + 1) * rows],
+                    active: &mut active_next[..rows],
+                    dones: &mut chunk.dones[t * e..(t + 1) * e],
+                },
+            )?;
+            for (env, &done) in chunk.dones[t * e..(t + 1) * e].iter().enumerate() {
+                self.starts[env * slots..(env + 1) * slots].fill(done != 0);
+            }
+            self.pending_episodes.extend(self.env.drain_finished());
+        }
+
+        // Bootstrap value of o_T; the critic's state is not advanced by it (o_T is o_0 next time).
+        let obs_last = &chunk.shared_obs[t_max * rows * sw..];
+        let mask = self.policy.masks(&self.starts)?;
+        let (v, _) =
+            self.policy
+                .critic
+                .step(&self.policy.batch(obs_last, rows)?, &self.critic_h, &mask)?;
+        chunk.values[t_max * rows..].copy_from_slice(&v.flatten_all()?.to_vec1::<f32>()?);
+
+        self.carry = Some((
+            chunk.obs[t_max * rows * w..].to_vec(),
+            chunk.shared_obs[t_max * rows * sw..].to_vec(),
+            chunk.active[t_max * rows..].to_vec(),
+        ));
+
+        let n = self.pending_episodes.len().min(chunk.episodes.len());
+        for (slot, stats) in chunk
+            .episodes
+            .iter_mut()
+            .zip(self.pending_episodes.drain(..n))
+        {
+            *slot = record(&stats);
+        }
+        chunk.episodes[n..].fill(EpisodeRecord::default());
+        Ok(n)
+    }
+
+    /// One policy step over all rows: log-probabilities over actions and values; advances the
+    /// GRU states.
+    fn policy_step(
+        &mut self,
+        obs: &[f32],
+        shared: &[f32],
+        rows: usize,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let mask = self.policy.masks(&self.starts)?;
+        let (logits, actor_h) =
+            self.policy
+                .actor
+                .step(&self.policy.batch(obs, rows)?, &self.actor_h, &mask)?;
+        let (value, critic_h) =
+            self.policy
+                .critic
+                .step(&self.policy.batch(shared, rows)?, &self.critic_h, &mask)?;
+        self.actor_h = actor_h;
+        self.critic_h = critic_h;
+        self.starts.fill(false);
+        let log_probs = log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?;
+        Ok((log_probs, value.flatten_all()?.to_vec1::<f32>()?))
+    }
+
+    /// The GRU state as the learner must replay it: zero where an episode starts.
+    fn masked_state(&self, h: &Tensor) -> Result<Vec<f32>> {
+        let mask = self.policy.masks(&self.starts)?;
+        Ok(h.broadcast_mul(&mask)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+}
+
+/// The chunk's record of an episode's statistics.
+pub fn record(s: &EpisodeStats) -> EpisodeRecord {
+    EpisodeRecord {
+        seed: s.seed,
+        level: s.level as u32,
+        length: s.length,
+        return_total: s.return_total,
+        return_form: s.return_form,
+        return_navi: s.return_navi,
+        return_avoid: s.return_avoid,
+        mean_formation_error_normalized: s.mean_formation_error_normalized,
+        second_half_formation_error_normalized: s.second_half_formation_error_normalized,
+        final_formation_error_normalized: s.final_formation_error_normalized,
+        collisions: s.collisions,
+        mean_progress_mps: s.mean_progress_mps,
+        arrived: s.arrived as u32,
+        agents_at_end: s.agents_at_end as u32,
+    }
+}

@@ -1,0 +1,536 @@
+//! The learner's receiving side of the zero-copy rollout transport (DESIGN.md "Data flow").
+//!
+//! [`Transport::start`] cleans up what crashed runs left in shared memory, creates every service
+//! of the run (refusing a run id that is already in use), and spawns the actor processes.
+//! [`Transport::collect`] blocks on the rollout event (no busy polling) until it holds the asked
+//! number of valid chunks, as iceoryx2 samples borrowed straight from shared memory; a
+//! [`Batch`] exposes them as slices until it is dropped, which hands the memory back to the
+//! actors. While waiting it watches the actors: one that exited is logged, its resources are
+//! cleaned up and it is spawned again. A chunk that fails validation is refused with an error
+//! naming the field, counted and logged; a chunk too stale for the policy is dropped, counted and
+//! logged; nothing is dropped silently. A killed actor's half-written chunk is never seen: a
+//! loaned sample becomes visible only when `send` completes.
+//!
+//! The services' quality of service is stated here, once (the actors only open them): safe
+//! overflow off and a bounded buffer per actor for rollouts (backpressure instead of loss);
+//! history 1 and latest-only for weights and control, so an actor that starts late, or is
+//! respawned, gets the newest.
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use std::ffi::OsString;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use shm_schema::control::Control;
+use shm_schema::rollout_chunk::{ChunkDims, ChunkHeader, ChunkLayout, ChunkView, validate};
+use shm_schema::weights::WeightsHeader;
+use shm_schema::{ALIGNMENT, services};
+
+/// How long [`Transport::collect`] waits on its listener before checking the actors' liveness.
+const LIVENESS_POLL: Duration = Duration::from_millis(100);
+
+/// How to start actor k: `program args... --actor-id k`.
+#[derive(Debug, Clone)]
+pub struct ActorCommand {
+    pub program: PathBuf,
+    pub args: Vec<OsString>,
+}
+
+/// What the transport is built for.
+#[derive(Debug, Clone)]
+pub struct TransportSettings {
+    pub run_id: u64,
+    pub actors: usize,
+    /// The dimensions every chunk must have.
+    pub dims: ChunkDims,
+    /// Floats of network parameters and of normalizer state in a weights message.
+    pub params: usize,
+    pub normalizer: usize,
+    /// Chunks each actor may have queued or borrowed by the learner at once.
+    pub buffer_per_actor: usize,
+    /// Chunks whose policy is more than this many versions old are dropped (counted, logged).
+    pub max_policy_lag: u64,
+    pub actor_command: ActorCommand,
+}
+
+/// Per-actor bookkeeping.
+#[derive(Debug, Clone, Default)]
+pub struct ActorStats {
+    /// Valid chunks received from this actor slot (all incarnations).
+    pub chunks: u64,
+    /// Times its process was spawned again after it ended.
+    pub respawns: u64,
+    /// The next sequence number expected from the current incarnation.
+    next_sequence: u64,
+}
+
+/// Counters over the whole run.
+#[derive(Debug, Clone, Default)]
+pub struct TransportStats {
+    pub actors: Vec<ActorStats>,
+    /// Chunks refused by validation.
+    pub rejected: u64,
+    /// Chunks dropped for being too stale.
+    pub dropped_stale: u64,
+    /// The last refusal, as its error message.
+    pub last_rejection: Option<String>,
+    /// Policy lag (current version − chunk version) of the last batch, max over its chunks.
+    pub last_policy_lag: u64,
+}
+
+/// Errors of the transport.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error(
+        "run id {run_id:016x} is already in use by a running relform (its rollout service exists); pick another run id or stop that run"
+    )]
+    RunIdInUse { run_id: u64 },
+    #[error("shared memory ({what}): {message}")]
+    Ipc { what: &'static str, message: String },
+    #[error(transparent)]
+    Schema(#[from] shm_schema::Error),
+    #[error("starting actor {actor} ({program}): {source}")]
+    Spawn {
+        actor: usize,
+        program: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("no chunk for {0:?} while waiting for {1} more")]
+    Timeout(Duration, usize),
+}
+
+fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> TransportError {
+    move |e| TransportError::Ipc {
+        what,
+        message: format!("{e:?}"),
+    }
+}
+
+type RolloutSample = Sample<ipc::Service, [u8], ChunkHeader>;
+
+/// Chunks held in shared memory until the batch is dropped.
+pub struct Batch {
+    samples: Vec<RolloutSample>,
+    dims: ChunkDims,
+}
+
+impl Batch {
+    /// Every chunk, its sections borrowed in place.
+    pub fn views(&self) -> Result<Vec<ChunkView<'_>>, shm_schema::Error> {
+        self.samples
+            .iter()
+            .map(|s| validate(s.user_header(), s.payload(), &self.dims))
+            .collect()
+    }
+
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+}
+
+/// The running transport: services, actor processes, counters.
+pub struct Transport {
+    settings: TransportSettings,
+    node: Node<ipc::Service>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], ChunkHeader>,
+    ready: iceoryx2::port::listener::Listener<ipc::Service>,
+    weights: iceoryx2::port::publisher::Publisher<ipc::Service, [f32], WeightsHeader>,
+    control: iceoryx2::port::publisher::Publisher<ipc::Service, Control, ()>,
+    wakeup: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    children: Vec<Option<Child>>,
+    version: u64,
+    control_sequence: u64,
+    last_control: Control,
+    stats: TransportStats,
+}
+
+impl Transport {
+    /// Creates the run's services and spawns the actors (who then wait for the first weights).
+    pub fn start(settings: TransportSettings) -> Result<Self, TransportError> {
+        // iceoryx2 warns on every start that it runs on its default configuration; that is intended.
+        iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+        let node = NodeBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(ipc("creating the learner node"))?;
+        // Stale resources of earlier runs that crashed.
+        let cleaned = node.try_cleanup_dead_nodes();
+        if cleaned.cleanups > 0 {
+            tracing::info!(
+                nodes = cleaned.cleanups,
+                "cleaned up shared memory of dead processes"
+            );
+        }
+        let run = settings.run_id;
+        let a = settings.actors.max(1);
+        // Room for one respawn of every actor before the dead incarnation is cleaned up.
+        let max_actor_nodes = 2 * a;
+        let layout = ChunkLayout::of(&settings.dims)?;
+        let rollouts = node
+            .service_builder(&services::rollouts(run)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<ChunkHeader>()
+            .payload_alignment(Alignment::new(ALIGNMENT).expect("a power of two"))
+            .enable_safe_overflow(false)
+            .history_size(0)
+            .max_publishers(max_actor_nodes + 1)
+            .max_subscribers(1)
+            .subscriber_max_buffer_size(settings.buffer_per_actor)
+            .subscriber_max_borrowed_samples(settings.buffer_per_actor * max_actor_nodes + 1)
+            .max_nodes(max_actor_nodes + 2)
+            .create()
+            .map_err(|e| match e {
+                iceoryx2::service::builder::publish_subscribe::PublishSubscribeCreateError::AlreadyExists => {
+                    TransportError::RunIdInUse { run_id: run }
+                }
+                other => TransportError::Ipc {
+                    what: "creating the rollout service",
+                    message: format!("{other:?}"),
+                },
+            })?;
+        let subscriber = rollouts
+            .subscriber_builder()
+            .buffer_size(settings.buffer_per_actor)
+            .create()
+            .map_err(ipc("subscribing to rollouts"))?;
+        let ready = node
+            .service_builder(&services::rollouts_ready(run)?)
+            .event()
+            .max_notifiers(max_actor_nodes + 1)
+            .max_listeners(1)
+            .max_nodes(max_actor_nodes + 2)
+            .create()
+            .map_err(ipc("creating the rollout event"))?
+            .listener_builder()
+            .create()
+            .map_err(ipc("creating the rollout listener"))?;
+        let weights = node
+            .service_builder(&services::weights(run)?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<WeightsHeader>()
+            .enable_safe_overflow(true)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .max_publishers(1)
+            .max_subscribers(max_actor_nodes + 1)
+            .max_nodes(max_actor_nodes + 2)
+            .create()
+            .map_err(ipc("creating the weights service"))?
+            .publisher_builder()
+            .initial_max_slice_len(settings.params + settings.normalizer)
+            .create()
+            .map_err(ipc("creating the weights publisher"))?;
+        let control = node
+            .service_builder(&services::control(run)?)
+            .publish_subscribe::<Control>()
+            .enable_safe_overflow(true)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .max_publishers(1)
+            .max_subscribers(max_actor_nodes + 1)
+            .max_nodes(max_actor_nodes + 2)
+            .create()
+            .map_err(ipc("creating the control service"))?
+            .publisher_builder()
+            .create()
+            .map_err(ipc("creating the control publisher"))?;
+        let wakeup = node
+            .service_builder(&services::actors_wakeup(run)?)
+            .event()
+            .max_notifiers(1)
+            .max_listeners(max_actor_nodes + 1)
+            .max_nodes(max_actor_nodes + 2)
+            .create()
+            .map_err(ipc("creating the wake-up event"))?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("creating the wake-up notifier"))?;
+        tracing::debug!(bytes = layout.bytes, "rollout chunk size");
+
+        let mut transport = Transport {
+            stats: TransportStats {
+                actors: vec![ActorStats::default(); settings.actors],
+                ..Default::default()
+            },
+            children: (0..settings.actors).map(|_| None).collect(),
+            settings,
+            node,
+            subscriber,
+            ready,
+            weights,
+            control,
+            wakeup,
+            version: 0,
+            control_sequence: 0,
+            last_control: Control::default(),
+        };
+        for k in 0..transport.settings.actors {
+            transport.spawn(k)?;
+        }
+        Ok(transport)
+    }
+
+    fn spawn(&mut self, actor: usize) -> Result<(), TransportError> {
+        let cmd = &self.settings.actor_command;
+        let child = Command::new(&cmd.program)
+            .args(&cmd.args)
+            .arg("--actor-id")
+            .arg(actor.to_string())
+            .stdin(Stdio::null())
+            .spawn()
+            .map_err(|source| TransportError::Spawn {
+                actor,
+                program: cmd.program.display().to_string(),
+                source,
+            })?;
+        tracing::info!(actor, pid = child.id(), "actor started");
+        self.children[actor] = Some(child);
+        self.stats.actors[actor].next_sequence = 0;
+        Ok(())
+    }
+
+    /// The operating-system process id of actor k, while it runs.
+    pub fn actor_pid(&self, actor: usize) -> Option<u32> {
+        self.children
+            .get(actor)
+            .and_then(|c| c.as_ref())
+            .map(Child::id)
+    }
+
+    /// Publishes policy `version` (latest only) and wakes the actors.
+    pub fn publish_weights(
+        &mut self,
+        version: u64,
+        params: &[f32],
+        normalizer: &[f32],
+    ) -> Result<(), TransportError> {
+        let n = params.len() + normalizer.len();
+        let sample = self
+            .weights
+            .loan_slice_uninit(n)
+            .map_err(ipc("loaning a weights sample"))?;
+        let mut sample = sample.write_from_fn(|i| {
+            if i < params.len() {
+                params[i]
+            } else {
+                normalizer[i - params.len()]
+            }
+        });
+        *sample.user_header_mut() = WeightsHeader::new(
+            self.settings.run_id,
+            version,
+            params.len(),
+            normalizer.len(),
+        );
+        sample.send().map_err(ipc("sending weights"))?;
+        self.version = version;
+        self.wake_actors()
+    }
+
+    /// Publishes the control state (latest only) and wakes the actors.
+    pub fn publish_control(
+        &mut self,
+        level: u32,
+        mode: shm_schema::control::Mode,
+        stop: bool,
+    ) -> Result<(), TransportError> {
+        self.control_sequence += 1;
+        let message = Control::new(self.control_sequence, level, mode, stop);
+        self.control
+            .send_copy(message)
+            .map_err(ipc("sending control"))?;
+        self.last_control = message;
+        self.wake_actors()
+    }
+
+    /// A subscriber that attached after the last weights or control message gets it (the
+    /// service's history) only when the publisher updates its connections; do that while
+    /// waiting, and wake the actors so a newly started one sees it.
+    fn serve_late_subscribers(&self) -> Result<(), TransportError> {
+        self.weights
+            .update_connections()
+            .map_err(ipc("updating weights connections"))?;
+        self.control
+            .update_connections()
+            .map_err(ipc("updating control connections"))?;
+        self.wake_actors()
+    }
+
+    fn wake_actors(&self) -> Result<(), TransportError> {
+        self.wakeup.notify().map_err(ipc("waking the actors"))?;
+        Ok(())
+    }
+
+    /// Blocks until `count` valid chunks are held (or `timeout` passes without any arriving).
+    pub fn collect(&mut self, count: usize, timeout: Duration) -> Result<Batch, TransportError> {
+        let mut samples = Vec::with_capacity(count);
+        let mut last_progress = Instant::now();
+        while samples.len() < count {
+            let before = samples.len();
+            self.drain_into(&mut samples, count)?;
+            if samples.len() > before {
+                last_progress = Instant::now();
+            }
+            if samples.len() >= count {
+                break;
+            }
+            if last_progress.elapsed() > timeout {
+                return Err(TransportError::Timeout(timeout, count - samples.len()));
+            }
+            self.ready
+                .timed_wait(|_| {}, LIVENESS_POLL)
+                .map_err(ipc("waiting for rollouts"))?;
+            self.check_actors()?;
+            self.serve_late_subscribers()?;
+        }
+        self.stats.last_policy_lag = samples
+            .iter()
+            .map(|s| self.version.saturating_sub(s.user_header().policy_version))
+            .max()
+            .unwrap_or(0);
+        Ok(Batch {
+            samples,
+            dims: self.settings.dims,
+        })
+    }
+
+    fn drain_into(
+        &mut self,
+        samples: &mut Vec<RolloutSample>,
+        count: usize,
+    ) -> Result<(), TransportError> {
+        while samples.len() < count {
+            let Some(sample) = self
+                .subscriber
+                .receive()
+                .map_err(ipc("receiving a rollout"))?
+            else {
+                return Ok(());
+            };
+            let header = *sample.user_header();
+            let verdict = self.admit(&sample);
+            if let Err(e) = verdict {
+                tracing::warn!(
+                    actor = header.actor_id,
+                    sequence = header.sequence,
+                    "refused a rollout chunk: {e}"
+                );
+                self.stats.rejected += 1;
+                self.stats.last_rejection = Some(e.to_string());
+                continue;
+            }
+            let lag = self.version.saturating_sub(header.policy_version);
+            if lag > self.settings.max_policy_lag {
+                tracing::warn!(
+                    actor = header.actor_id,
+                    lag,
+                    "dropped a rollout chunk: policy too stale"
+                );
+                self.stats.dropped_stale += 1;
+                continue;
+            }
+            let actor = &mut self.stats.actors[header.actor_id as usize];
+            if header.sequence != actor.next_sequence {
+                tracing::warn!(
+                    actor = header.actor_id,
+                    expected = actor.next_sequence,
+                    got = header.sequence,
+                    "rollout sequence jumped"
+                );
+            }
+            actor.next_sequence = header.sequence + 1;
+            actor.chunks += 1;
+            samples.push(sample);
+        }
+        Ok(())
+    }
+
+    /// Validates a received chunk and checks that it belongs to this run and one of its actors.
+    fn admit(&self, sample: &RolloutSample) -> Result<(), shm_schema::Error> {
+        let header = sample.user_header();
+        validate(header, sample.payload(), &self.settings.dims)?;
+        if header.run_id != self.settings.run_id {
+            return Err(shm_schema::Error::Mismatch {
+                what: "rollout chunk",
+                field: "run_id",
+                found: header.run_id,
+                expected: self.settings.run_id,
+            });
+        }
+        if header.actor_id as usize >= self.settings.actors {
+            return Err(shm_schema::Error::Invalid {
+                what: "rollout chunk",
+                field: "actor_id",
+                value: header.actor_id as u64,
+            });
+        }
+        Ok(())
+    }
+
+    /// Respawns actors whose process ended, after cleaning up their shared-memory resources.
+    fn check_actors(&mut self) -> Result<(), TransportError> {
+        for k in 0..self.children.len() {
+            let exited = match self.children[k].as_mut() {
+                Some(child) => child.try_wait().ok().flatten(),
+                None => continue,
+            };
+            if let Some(status) = exited {
+                tracing::warn!(actor = k, %status, "actor ended; cleaning up and starting it again");
+                self.children[k] = None;
+                let cleaned = self.node.try_cleanup_dead_nodes();
+                tracing::info!(nodes = cleaned.cleanups, "dead actor resources cleaned up");
+                self.stats.actors[k].respawns += 1;
+                self.spawn(k)?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn stats(&self) -> &TransportStats {
+        &self.stats
+    }
+
+    /// The current policy version.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Tells the actors to stop, waits for them (killing any that do not stop within `grace`),
+    /// and removes the run's services.
+    pub fn shutdown(mut self, grace: Duration) -> Result<(), TransportError> {
+        let level = self.last_control.level;
+        let mode = self
+            .last_control
+            .mode()
+            .unwrap_or(shm_schema::control::Mode::Train);
+        self.publish_control(level, mode, true)?;
+        let deadline = Instant::now() + grace;
+        for child in self.children.iter_mut().filter_map(Option::as_mut) {
+            // Chunks an actor sends while stopping are released with the subscriber.
+            while child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
+                while self.subscriber.receive().ok().flatten().is_some() {}
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Transport {
+    /// No orphans: an actor still running when the transport goes is killed and reaped.
+    fn drop(&mut self) {
+        for child in self.children.iter_mut().filter_map(Option::as_mut) {
+            if child.try_wait().ok().flatten().is_none() {
+                let _ = child.kill();
+            }
+            let _ = child.wait();
+        }
+    }
+}
