@@ -49,6 +49,21 @@ pub struct ActorSettings {
     pub backpressure_timeout: Duration,
 }
 
+/// Environment variables an actor process starts with (both are read before `main` runs):
+/// candle's CPU thread pool down to one thread (its barrier pool yields in a loop while it waits,
+/// taking the second core from the simulator and the learner), and glibc's malloc told to keep
+/// freed memory — candle allocates a fresh buffer for every op's output, and with glibc's
+/// defaults every buffer over 128 KiB is an `mmap` that page-faults on first touch (measured:
+/// 22.9 k → 29.2 k agent-steps/s for a 256-agent actor).
+pub const PROCESS_ENV: &[(&str, &str)] = &[
+    ("CANDLE_NUM_THREADS", "1"),
+    ("RAYON_NUM_THREADS", "1"),
+    (
+        "GLIBC_TUNABLES",
+        "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=4294967296",
+    ),
+];
+
 /// The seed of actor `actor_id`'s environments and sampling in a run seeded with `seed`.
 pub fn actor_seed(seed: u64, actor_id: u32) -> u64 {
     sim::vec_env::episode_seed(seed, actor_id as usize, u64::MAX)

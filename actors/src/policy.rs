@@ -189,8 +189,16 @@ impl Gru {
     /// One step; `mask` is (batch, 1), 0 where an episode starts.
     fn step(&self, x: &Tensor, h: &Tensor, mask: &Tensor) -> candle_core::Result<Tensor> {
         let h = h.broadcast_mul(mask)?;
-        let gi = self.input.forward(x)?.chunk(3, D::Minus1)?;
-        let gh = self.recurrent.forward(&h)?.chunk(3, D::Minus1)?;
+        // The three gates of a (batch, 3·64) product are strided views; element-wise ops on
+        // strided tensors take candle's slow indexed path, so make each gate contiguous.
+        let gates = |t: Tensor| -> candle_core::Result<Vec<Tensor>> {
+            t.chunk(3, D::Minus1)?
+                .into_iter()
+                .map(|g| g.contiguous())
+                .collect()
+        };
+        let gi = gates(self.input.forward(x)?)?;
+        let gh = gates(self.recurrent.forward(&h)?)?;
         let r = candle_nn::ops::sigmoid(&(&gi[0] + &gh[0])?)?;
         let z = candle_nn::ops::sigmoid(&(&gi[1] + &gh[1])?)?;
         let n = tanh(&(&gi[2] + (r * &gh[2])?)?)?;

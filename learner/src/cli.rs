@@ -66,6 +66,12 @@ pub struct SimArgs {
 enum BenchCommand {
     /// Vectorized simulator steps per second.
     Sim(bench::SimBenchArgs),
+    /// Rollout-chunk throughput, iceoryx2 zero-copy against a Unix socket, and an actor's share
+    /// of time in transport.
+    Transport(bench::TransportBenchArgs),
+    /// A producer process of `bench transport` (started by it, not by hand).
+    #[command(hide = true)]
+    TransportProducer(bench::ProducerArgs),
 }
 
 /// Parses `args` and runs the subcommand.
@@ -79,6 +85,8 @@ where
     match cli.command {
         Command::Sim(args) => simulate::run(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
+        Command::Bench(BenchCommand::Transport(args)) => bench::transport(&args),
+        Command::Bench(BenchCommand::TransportProducer(args)) => bench::producer(&args),
         Command::Actor(args) => Ok(actors::actor::run(&args.settings()?)?),
     }
 }

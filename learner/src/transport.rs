@@ -280,6 +280,7 @@ impl Transport {
     fn spawn(&mut self, actor: usize) -> Result<(), TransportError> {
         let cmd = &self.settings.actor_command;
         let child = Command::new(&cmd.program)
+            .envs(actors::actor::PROCESS_ENV.iter().copied())
             .args(&cmd.args)
             .arg("--actor-id")
             .arg(actor.to_string())

@@ -198,4 +198,51 @@ mod bench {
             assert!(l["env_steps_per_s"].as_f64().unwrap() > 0.0);
         }
     }
+
+    #[test]
+    fn bench_transport_prints_both_transports_and_the_rollout_share() {
+        let out = relform()
+            .args([
+                "bench",
+                "transport",
+                "--seconds",
+                "0.2",
+                "--chunk-bytes",
+                "65536",
+                "--actors",
+                "1",
+                "--rollout-envs",
+                "1",
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 3, "iceoryx2, uds, rollout");
+        for l in &lines {
+            for key in [
+                "transport",
+                "chunk_bytes",
+                "actors",
+                "chunks_per_s",
+                "gb_per_s",
+            ] {
+                assert!(!l[key].is_null(), "missing `{key}` in {l}");
+            }
+            assert!(l["chunks_per_s"].as_f64().unwrap() > 0.0, "{l}");
+        }
+        assert_eq!(lines[0]["transport"], "iceoryx2");
+        assert_eq!(lines[1]["transport"], "uds");
+        let share = lines[2]["transport_fraction"].as_f64().unwrap();
+        assert!((0.0..1.0).contains(&share));
+        assert!(lines[2]["agent_steps_per_s"].as_f64().unwrap() > 0.0);
+    }
 }

@@ -1,5 +1,4 @@
-//! `relform bench ...`: whole-system throughput, one JSON object per line, so scripts can
-//! compare runs side by side (`scripts/bench-peers.sh`).
+//! `relform bench sim`: vectorized simulator steps per second.
 
 use clap::Args;
 use rand::{RngExt, SeedableRng};
@@ -10,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use sim::{StepBuffers, VecEnv, WorldParams};
 
+use super::WINDOWS;
 use crate::simulate::load_config;
 
 /// Options of `relform bench sim`.
@@ -49,10 +49,6 @@ struct SimBenchLine {
     env_steps_per_s: f64,
     agent_steps_per_s: f64,
 }
-
-/// Timing windows per measurement; the median window is reported, so a moment of load from
-/// elsewhere on the machine does not move the figure.
-const WINDOWS: usize = 5;
 
 /// Distinct pre-drawn action rows cycled through while timing, so drawing random numbers is not
 /// part of the measurement.
