@@ -49,20 +49,12 @@ pub struct ActorSettings {
     pub backpressure_timeout: Duration,
 }
 
-/// Environment variables an actor process starts with (both are read before `main` runs):
-/// candle's CPU thread pool down to one thread (its barrier pool yields in a loop while it waits,
-/// taking the second core from the simulator and the learner), and glibc's malloc told to keep
-/// freed memory — candle allocates a fresh buffer for every op's output, and with glibc's
-/// defaults every buffer over 128 KiB is an `mmap` that page-faults on first touch (measured:
-/// 22.9 k → 29.2 k agent-steps/s for a 256-agent actor).
-pub const PROCESS_ENV: &[(&str, &str)] = &[
-    ("CANDLE_NUM_THREADS", "1"),
-    ("RAYON_NUM_THREADS", "1"),
-    (
-        "GLIBC_TUNABLES",
-        "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=4294967296",
-    ),
-];
+/// Environment variables an actor process starts with (candle reads them once, at its first
+/// op): its CPU thread pool down to one thread. Its barrier pool yields in a loop while it
+/// waits, which takes the second core from the simulator and the learner, and at an actor's
+/// batch sizes a second thread does not pay (median of 3 runs: 22.7 k agent-steps/s with the
+/// default pool, 24.6 k with one thread).
+pub const PROCESS_ENV: &[(&str, &str)] = &[("CANDLE_NUM_THREADS", "1"), ("RAYON_NUM_THREADS", "1")];
 
 /// The seed of actor `actor_id`'s environments and sampling in a run seeded with `seed`.
 pub fn actor_seed(seed: u64, actor_id: u32) -> u64 {
