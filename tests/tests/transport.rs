@@ -238,6 +238,20 @@ fn weights_published_at_a_version_reach_every_actor_and_chunks_report_it() {
     actors.dedup();
     assert_eq!(actors, vec![0, 1, 2], "all three actors received v7");
     drop(second);
+
+    // A curriculum level reaches the actors between chunks, like the weights.
+    sut.publish_control(3, shm_schema::control::Mode::Train, false)
+        .unwrap();
+    sut.publish_weights(8, &weights, &[]).unwrap();
+    let third = sut.collect(6, TIMEOUT).unwrap();
+    assert!(
+        third
+            .views()
+            .unwrap()
+            .iter()
+            .all(|v| v.header.level == 3 && v.header.policy_version == 8)
+    );
+    drop(third);
     sut.shutdown(Duration::from_secs(10)).unwrap();
 }
 
