@@ -52,8 +52,8 @@ pub struct ActorSettings {
 /// Environment variables an actor process starts with (candle reads them once, at its first
 /// op): its CPU thread pool down to one thread. Its barrier pool yields in a loop while it
 /// waits, which takes the second core from the simulator and the learner, and at an actor's
-/// batch sizes a second thread does not pay (median of 3 runs: 22.7 k agent-steps/s with the
-/// default pool, 24.6 k with one thread).
+/// batch sizes a second thread does not pay (median of 3 runs of `bench transport`'s rollout:
+/// 80 k agent-steps/s with the default pool, 115 k with one thread).
 pub const PROCESS_ENV: &[(&str, &str)] = &[("CANDLE_NUM_THREADS", "1"), ("RAYON_NUM_THREADS", "1")];
 
 /// The seed of actor `actor_id`'s environments and sampling in a run seeded with `seed`.

@@ -228,8 +228,11 @@ impl Collector {
             self.policy
                 .critic
                 .step(&self.policy.batch(shared, rows)?, &self.critic_h, &mask)?;
-        self.actor_h = actor_h;
-        self.critic_h = critic_h;
+        // Detached: the parameters are trainable variables, so every op output records its
+        // inputs for backpropagation, and a carried state would chain the whole rollout's graph
+        // behind it — memory growing with every step (every allocation a fresh, faulting page).
+        self.actor_h = actor_h.detach();
+        self.critic_h = critic_h.detach();
         self.starts.fill(false);
         let log_probs = log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?;
         Ok((log_probs, value.flatten_all()?.to_vec1::<f32>()?))
