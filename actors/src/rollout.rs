@@ -264,3 +264,33 @@ pub fn record(s: &EpisodeStats) -> EpisodeRecord {
         agents_at_end: s.agents_at_end as u32,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shm_schema::rollout_chunk::{ChunkLayout, carve};
+
+    #[test]
+    fn carried_gru_states_do_not_chain_the_rollouts_graph() {
+        let settings = CollectorSettings {
+            config: SimConfig::default(),
+            envs: 2,
+            steps: 3,
+            max_episodes: 2,
+            seed: 1,
+            sim_threads: 1,
+        };
+        let mut sut = Collector::new(&settings, 1).unwrap();
+        let dims = sut.dims();
+        let bytes = ChunkLayout::of(&dims).unwrap().bytes;
+        let mut buffer = vec![0u64; bytes / 8 + 16];
+        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
+        let skip = all.as_ptr().align_offset(shm_schema::ALIGNMENT);
+        for _ in 0..2 {
+            sut.fill(&mut carve(&mut all[skip..skip + bytes], &dims).unwrap())
+                .unwrap();
+        }
+        // A state that tracked ops would hold every earlier step's tensors alive.
+        assert!(!sut.actor_h.track_op() && !sut.critic_h.track_op());
+    }
+}
