@@ -2,7 +2,9 @@
 //! and the learner trains.
 //!
 //! Each network is: input LayerNorm → 3 × (Linear(64) → ReLU → LayerNorm) → GRU(64) → LayerNorm
-//! → Linear head (the actor's action logits, the critic's one value), as in the MAPPO reference.
+//! → Linear head (the actor's action logits, the critic's one value), as in the MAPPO reference,
+//! initialized as it does: orthogonal weights (gain √2 for the hidden layers, 1 for the GRU and
+//! the value head, 0.01 for the policy head), zero biases, LayerNorm gain 1 and bias 0.
 //! The GRU follows the usual convention: r = σ(W_r x + U_r h + b_r), z = σ(W_z x + U_z h + b_z),
 //! n = tanh(W_n x + b_n + r ⊙ (U_n h + c_n)), h' = (1 − z) ⊙ n + z ⊙ h, with h multiplied by the
 //! episode mask (0 at an episode start) before the step.
@@ -99,21 +101,44 @@ impl ParamSet {
     }
 }
 
-/// Uniform(−1/√fan_in, 1/√fan_in) initialization from a seeded generator, so two processes
-/// that build the same network from the same seed hold the same parameters.
+/// Orthogonal initialization (Saxe et al. 2014, as the MAPPO reference does it), from a seeded
+/// generator so two processes that build the same network from one seed hold the same weights.
+///
+/// For a (rows, cols) weight: draw a Gaussian matrix of max × min(rows, cols), take its thin QR
+/// with faer, fix the signs so R's diagonal is positive (which makes the result uniformly
+/// distributed over orthogonal matrices), transpose when rows < cols, and scale by the gain. Then
+/// W Wᵀ = gain² I when rows ≤ cols, and Wᵀ W = gain² I otherwise.
 struct Init {
     rng: Pcg64Mcg,
     device: Device,
 }
 
+/// Gain of the hidden layers (ReLU): √2.
+const HIDDEN_GAIN: f64 = std::f64::consts::SQRT_2;
+/// Gain of the policy head: 0.01, so the initial policy is close to uniform (MAPPO reference).
+const POLICY_HEAD_GAIN: f64 = 0.01;
+/// Gain of the value head and of the GRU: 1.
+const UNIT_GAIN: f64 = 1.0;
+
 impl Init {
-    fn uniform(&mut self, shape: &[usize], fan_in: usize) -> candle_core::Result<Tensor> {
-        let bound = 1.0 / (fan_in as f32).sqrt();
-        let n: usize = shape.iter().product();
-        let values: Vec<f32> = (0..n)
-            .map(|_| self.rng.random_range(-bound..bound))
+    fn orthogonal(&mut self, rows: usize, cols: usize, gain: f64) -> candle_core::Result<Tensor> {
+        let (tall, short) = (rows.max(cols), rows.min(cols));
+        let gaussian = faer::Mat::<f64>::from_fn(tall, short, |_, _| {
+            self.rng.sample(rand_distr::StandardNormal)
+        });
+        let qr = gaussian.qr();
+        let q = qr.compute_thin_Q();
+        let r = qr.thin_R();
+        let value = |i: usize, j: usize| {
+            // Element (i, j) of the (rows, cols) result, from the tall × short Q.
+            let (a, b) = if rows >= cols { (i, j) } else { (j, i) };
+            let sign = if r[(b, b)] < 0.0 { -1.0 } else { 1.0 };
+            (gain * sign * q[(a, b)]) as f32
+        };
+        let values: Vec<f32> = (0..rows * cols)
+            .map(|k| value(k / cols, k % cols))
             .collect();
-        Tensor::from_vec(values, shape, &self.device)
+        Tensor::from_vec(values, (rows, cols), &self.device)
     }
 
     fn constant(&self, shape: &[usize], value: f32) -> candle_core::Result<Tensor> {
@@ -127,16 +152,17 @@ struct Linear {
 }
 
 impl Linear {
+    /// Orthogonal weight of the given gain, zero bias.
     fn new(
         params: &mut ParamSet,
         init: &mut Init,
         name: &str,
-        inp: usize,
-        out: usize,
+        (inp, out): (usize, usize),
+        gain: f64,
     ) -> candle_core::Result<Self> {
         Ok(Linear {
-            weight: params.add(format!("{name}.weight"), init.uniform(&[out, inp], inp)?)?,
-            bias: params.add(format!("{name}.bias"), init.uniform(&[out], inp)?)?,
+            weight: params.add(format!("{name}.weight"), init.orthogonal(out, inp, gain)?)?,
+            bias: params.add(format!("{name}.bias"), init.constant(&[out], 0.0)?)?,
         })
     }
 
@@ -181,8 +207,20 @@ impl Gru {
         width: usize,
     ) -> candle_core::Result<Self> {
         Ok(Gru {
-            input: Linear::new(params, init, &format!("{name}.input"), width, 3 * width)?,
-            recurrent: Linear::new(params, init, &format!("{name}.recurrent"), width, 3 * width)?,
+            input: Linear::new(
+                params,
+                init,
+                &format!("{name}.input"),
+                (width, 3 * width),
+                UNIT_GAIN,
+            )?,
+            recurrent: Linear::new(
+                params,
+                init,
+                &format!("{name}.recurrent"),
+                (width, 3 * width),
+                UNIT_GAIN,
+            )?,
         })
     }
 
@@ -226,8 +264,8 @@ impl RecurrentNet {
         params: &mut ParamSet,
         init: &mut Init,
         name: &str,
-        inp: usize,
-        out: usize,
+        (inp, out): (usize, usize),
+        head_gain: f64,
     ) -> candle_core::Result<Self> {
         let input_norm = LayerNorm::new(params, init, &format!("{name}.input_norm"), inp)?;
         let mut layers = Vec::new();
@@ -237,8 +275,8 @@ impl RecurrentNet {
                 params,
                 init,
                 &format!("{name}.layers.{k}.linear"),
-                width,
-                HIDDEN,
+                (width, HIDDEN),
+                HIDDEN_GAIN,
             )?;
             let norm = LayerNorm::new(params, init, &format!("{name}.layers.{k}.norm"), HIDDEN)?;
             layers.push((linear, norm));
@@ -249,7 +287,13 @@ impl RecurrentNet {
             layers,
             gru: Gru::new(params, init, &format!("{name}.gru"), HIDDEN)?,
             gru_norm: LayerNorm::new(params, init, &format!("{name}.gru_norm"), HIDDEN)?,
-            head: Linear::new(params, init, &format!("{name}.head"), HIDDEN, out)?,
+            head: Linear::new(
+                params,
+                init,
+                &format!("{name}.head"),
+                (HIDDEN, out),
+                head_gain,
+            )?,
         })
     }
 
@@ -292,10 +336,16 @@ impl ActorCritic {
             &mut params,
             &mut init,
             "actor",
-            shape.obs_width,
-            shape.actions,
+            (shape.obs_width, shape.actions),
+            POLICY_HEAD_GAIN,
         )?;
-        let critic = RecurrentNet::new(&mut params, &mut init, "critic", shape.shared_width, 1)?;
+        let critic = RecurrentNet::new(
+            &mut params,
+            &mut init,
+            "critic",
+            (shape.shared_width, 1),
+            UNIT_GAIN,
+        )?;
         Ok(ActorCritic {
             shape,
             actor,
@@ -349,4 +399,88 @@ pub fn sample_actions(
 /// Zeros of shape (rows, HIDDEN), the state at an episode start.
 pub fn zero_state(rows: usize, device: &Device) -> candle_core::Result<Tensor> {
     Tensor::zeros((rows, HIDDEN), DType::F32, device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// W Wᵀ (rows ≤ cols) or Wᵀ W (rows > cols), which orthogonal init makes gain² I.
+    fn gram(w: &Tensor) -> Vec<Vec<f32>> {
+        let (rows, cols) = w.dims2().unwrap();
+        let w = if rows <= cols {
+            w.clone()
+        } else {
+            w.t().unwrap()
+        };
+        w.matmul(&w.t().unwrap()).unwrap().to_vec2::<f32>().unwrap()
+    }
+
+    #[test]
+    fn weights_are_orthogonal_with_the_reference_gains_and_biases_are_zero() {
+        let sut = ActorCritic::new(
+            PolicyShape {
+                obs_width: 18,
+                shared_width: 72,
+                actions: 7,
+            },
+            3,
+        )
+        .unwrap();
+        let mut checked = 0;
+        for (name, var) in sut.params.names().iter().zip(sut.params.vars()) {
+            let t = var.as_tensor();
+            if name.ends_with("linear.weight")
+                || name.contains("gru.") && name.ends_with(".weight")
+                || name.ends_with("head.weight")
+            {
+                let gain: f32 = if name.contains("layers.") {
+                    2f32.sqrt()
+                } else if name == "actor.head.weight" {
+                    0.01
+                } else {
+                    1.0
+                };
+                for (i, row) in gram(t).iter().enumerate() {
+                    for (j, &x) in row.iter().enumerate() {
+                        let expected = if i == j { gain * gain } else { 0.0 };
+                        assert!(
+                            (x - expected).abs() < 1e-4 * gain * gain.max(1.0) + 1e-6,
+                            "{name}: ({i},{j}) = {x}"
+                        );
+                    }
+                }
+                checked += 1;
+            } else if name.ends_with(".bias") && !name.contains("norm") {
+                assert!(
+                    t.flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                        .iter()
+                        .all(|&b| b == 0.0),
+                    "{name}"
+                );
+            }
+        }
+        // Per network: 3 hidden layers, 2 GRU matrices, 1 head.
+        assert_eq!(checked, 12);
+    }
+
+    #[test]
+    fn the_same_seed_builds_the_same_network() {
+        let shape = PolicyShape {
+            obs_width: 18,
+            shared_width: 72,
+            actions: 7,
+        };
+        let (a, b) = (
+            ActorCritic::new(shape, 5).unwrap(),
+            ActorCritic::new(shape, 5).unwrap(),
+        );
+        let (mut wa, mut wb) = (vec![0.0; a.params.len()], vec![0.0; b.params.len()]);
+        a.params.write_flat(&mut wa).unwrap();
+        b.params.write_flat(&mut wb).unwrap();
+        assert_eq!(wa, wb);
+    }
 }
