@@ -65,7 +65,13 @@ pub struct ActorStats {
     pub respawns: u64,
     /// The next sequence number expected from the current incarnation.
     next_sequence: u64,
+    /// Incarnations in a row that ended before delivering a chunk.
+    failed_starts: u32,
 }
+
+/// An actor that ends this many times in a row without delivering a chunk is not started again:
+/// it is failing at start-up (a bad configuration, a mismatched build), not being killed.
+const MAX_FAILED_STARTS: u32 = 3;
 
 /// Counters over the whole run.
 #[derive(Debug, Clone, Default)]
@@ -101,6 +107,14 @@ pub enum TransportError {
     },
     #[error("no chunk for {0:?} while waiting for {1} more")]
     Timeout(Duration, usize),
+    #[error(
+        "actor {actor} ended {starts} times in a row before delivering a chunk (last: {status}); its stderr says why"
+    )]
+    ActorKeepsFailing {
+        actor: usize,
+        starts: u32,
+        status: std::process::ExitStatus,
+    },
 }
 
 fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> TransportError {
@@ -483,8 +497,21 @@ impl Transport {
                 None => continue,
             };
             if let Some(status) = exited {
-                tracing::warn!(actor = k, %status, "actor ended; cleaning up and starting it again");
                 self.children[k] = None;
+                let stats = &mut self.stats.actors[k];
+                if stats.next_sequence == 0 {
+                    stats.failed_starts += 1;
+                    if stats.failed_starts >= MAX_FAILED_STARTS {
+                        return Err(TransportError::ActorKeepsFailing {
+                            actor: k,
+                            starts: stats.failed_starts,
+                            status,
+                        });
+                    }
+                } else {
+                    stats.failed_starts = 0;
+                }
+                tracing::warn!(actor = k, %status, "actor ended; cleaning up and starting it again");
                 let cleaned = self.node.try_cleanup_dead_nodes();
                 tracing::info!(nodes = cleaned.cleanups, "dead actor resources cleaned up");
                 self.stats.actors[k].respawns += 1;

@@ -311,6 +311,31 @@ fn an_actor_blocked_on_a_learner_that_stopped_reading_gives_up_after_its_timeout
 }
 
 #[test]
+fn an_actor_that_fails_at_every_start_is_reported_not_restarted_forever() {
+    let run_id = unique_run_id(8);
+    let mut l = launch(run_id, None);
+    l.config_toml = "[lidar]\nbeams = 12\n".into();
+    let (mut sut, _l, reference) = start_with(l, 1, 2);
+    sut.publish_weights(0, &weights_of(&reference), &[])
+        .unwrap();
+    let err = sut
+        .collect(1, TIMEOUT)
+        .err()
+        .expect("the actor cannot start");
+    assert!(
+        matches!(
+            err,
+            TransportError::ActorKeepsFailing {
+                actor: 0,
+                starts: 3,
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_second_learner_with_the_same_run_id_is_refused() {
     let run_id = unique_run_id(4);
     let (first, _l, reference) = start(run_id, 0, None);
