@@ -219,20 +219,9 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
         sequence += 1;
         sent_at_version += 1;
 
-        stop = apply_control(&control, &mut collector)?;
-        if let Some(v) = take_weights(&weights, &collector, params_len, run)? {
-            if v != current {
-                sent_at_version = 0;
-            }
-            version = Some(v);
-        }
-        // Sync mode: the policy version's share is sent; wait for the learner's next policy.
-        while !stop
-            && settings
-                .chunks_per_version
-                .is_some_and(|k| sent_at_version >= k)
-        {
-            wait(&wakeup, &learner_alive)?;
+        // Newest control and weights; in sync mode, once this policy version's share is sent,
+        // wait until the learner publishes the next one.
+        loop {
             stop = apply_control(&control, &mut collector)?;
             if let Some(v) = take_weights(&weights, &collector, params_len, run)? {
                 if v != current {
@@ -240,6 +229,13 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
                 }
                 version = Some(v);
             }
+            let share_sent = settings
+                .chunks_per_version
+                .is_some_and(|k| sent_at_version >= k);
+            if stop || !share_sent {
+                break;
+            }
+            wait(&wakeup, &learner_alive)?;
         }
     }
     Ok(())
