@@ -27,6 +27,7 @@ use shm_schema::weights::WeightsHeader;
 use shm_schema::{SCHEMA_VERSION, services};
 
 use crate::error::{Error, Result, ipc};
+use crate::policy::ValueScale;
 use crate::rollout::{Collector, CollectorSettings};
 
 /// How long an actor waits on its listener before checking that the learner still lives.
@@ -143,7 +144,7 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
     // Block for the first weights: they prove the learner is up and ready to receive.
     while version.is_none() && !stop {
         wait(&wakeup, &learner_alive)?;
-        version = take_weights(&weights, &collector, params_len, settings.run_id)?.or(version);
+        version = take_weights(&weights, &mut collector, params_len, settings.run_id)?.or(version);
         stop = apply_control(&control, &mut collector)?;
     }
     // The learner's subscriber must be attached before the first sample, or send() reaches nobody.
@@ -223,7 +224,7 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
         // wait until the learner publishes the next one.
         loop {
             stop = apply_control(&control, &mut collector)?;
-            if let Some(v) = take_weights(&weights, &collector, params_len, run)? {
+            if let Some(v) = take_weights(&weights, &mut collector, params_len, run)? {
                 if v != current {
                     sent_at_version = 0;
                 }
@@ -259,7 +260,7 @@ fn wait(
 /// Loads the newest weights if any arrived; returns their version.
 fn take_weights(
     subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, [f32], WeightsHeader>,
-    collector: &Collector,
+    collector: &mut Collector,
     params_len: usize,
     run_id: u64,
 ) -> Result<Option<u64>> {
@@ -280,8 +281,10 @@ fn take_weights(
         }
         .into());
     }
-    let (params, _normalizer) = header.split(sample.payload(), params_len)?;
+    let (params, normalizer) = header.split(sample.payload(), params_len)?;
+    let scale = ValueScale::from_normalizer(normalizer).map_err(Error::BadWeights)?;
     collector.policy().params.read_flat(params)?;
+    collector.set_value_scale(scale);
     Ok(Some(header.policy_version))
 }
 

@@ -12,6 +12,9 @@ pub enum Error {
     /// An iceoryx2 call failed; `what` says which.
     #[error("shared memory ({what}): {message}")]
     Ipc { what: &'static str, message: String },
+    /// A weights message that cannot be used.
+    #[error("weights: {0}")]
+    BadWeights(String),
     /// The learner went away (its process ended, or it stopped consuming for too long).
     #[error("the learner is gone: {0}")]
     LearnerGone(String),

@@ -18,6 +18,7 @@
 use candle_core::{D, DType, Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
+use sim::WorldParams;
 
 /// Width of every hidden layer and of the GRU (paper §IV-A).
 pub const HIDDEN: usize = 64;
@@ -30,6 +31,36 @@ pub struct PolicyShape {
     pub obs_width: usize,
     pub shared_width: usize,
     pub actions: usize,
+}
+
+impl PolicyShape {
+    /// The shape a scenario's observations and actions need.
+    pub fn of(params: &WorldParams) -> Self {
+        PolicyShape {
+            obs_width: params.layout.width(),
+            shared_width: params.layout.shared_width(),
+            actions: params.actions.len(),
+        }
+    }
+}
+
+/// Fixed per-feature factors each network applies to its input before the input LayerNorm
+/// (observation normalization: `sim::ObsLayout::feature_scales`). Not trained; derived from
+/// the scenario the network is trained in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputScales {
+    pub obs: Vec<f32>,
+    pub shared: Vec<f32>,
+}
+
+impl InputScales {
+    pub fn of(params: &WorldParams) -> Self {
+        let lengths = params.feature_lengths();
+        InputScales {
+            obs: params.layout.feature_scales(lengths),
+            shared: params.layout.shared_feature_scales(lengths),
+        }
+    }
 }
 
 /// Named parameters in definition order.
@@ -56,6 +87,14 @@ impl ParamSet {
     /// The trainable variables, in blob order.
     pub fn vars(&self) -> &[Var] {
         &self.vars
+    }
+
+    /// The variable called `name`.
+    pub fn var(&self, name: &str) -> Option<&Var> {
+        self.names
+            .iter()
+            .position(|n| n == name)
+            .map(|k| &self.vars[k])
     }
 
     /// Floats in the flat blob.
@@ -252,6 +291,8 @@ fn tanh(x: &Tensor) -> candle_core::Result<Tensor> {
 
 /// One recurrent network: feature layers, GRU, head.
 pub struct RecurrentNet {
+    /// (1, in), constant.
+    input_scale: Tensor,
     input_norm: LayerNorm,
     layers: Vec<(Linear, LayerNorm)>,
     gru: Gru,
@@ -264,9 +305,12 @@ impl RecurrentNet {
         params: &mut ParamSet,
         init: &mut Init,
         name: &str,
-        (inp, out): (usize, usize),
+        input_scale: &[f32],
+        out: usize,
         head_gain: f64,
     ) -> candle_core::Result<Self> {
+        let inp = input_scale.len();
+        let input_scale = Tensor::from_slice(input_scale, (1, inp), &init.device)?;
         let input_norm = LayerNorm::new(params, init, &format!("{name}.input_norm"), inp)?;
         let mut layers = Vec::new();
         let mut width = inp;
@@ -283,6 +327,7 @@ impl RecurrentNet {
             width = HIDDEN;
         }
         Ok(RecurrentNet {
+            input_scale,
             input_norm,
             layers,
             gru: Gru::new(params, init, &format!("{name}.gru"), HIDDEN)?,
@@ -304,13 +349,44 @@ impl RecurrentNet {
         h: &Tensor,
         mask: &Tensor,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        let mut y = self.input_norm.forward(x)?;
+        self.sequence(x, h, mask, 1)
+    }
+
+    /// `steps` steps of a batch of sequences, time-major: `x` is (steps·batch, in) with row
+    /// t·batch + b for step t of sequence b, `h0` (batch, 64) the states before step 0, `masks`
+    /// (steps·batch, 1), 0 where an episode starts (the state is reset before that step).
+    /// Returns the outputs (steps·batch, out) and the GRU state after every step
+    /// (steps·batch, 64), in the same row order.
+    ///
+    /// Only the GRU runs step by step; the feature layers and the head see all steps at once.
+    pub fn sequence(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        masks: &Tensor,
+        steps: usize,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let batch = h0.dim(0)?;
+        let mut y = self
+            .input_norm
+            .forward(&x.broadcast_mul(&self.input_scale)?)?;
         for (linear, norm) in &self.layers {
             y = norm.forward(&linear.forward(&y)?.relu()?)?;
         }
-        let h = self.gru.step(&y, h, mask)?;
-        let out = self.head.forward(&self.gru_norm.forward(&h)?)?;
-        Ok((out, h))
+        let mut h = h0.clone();
+        let mut states = Vec::with_capacity(steps);
+        for t in 0..steps {
+            let rows = |m: &Tensor| m.narrow(0, t * batch, batch);
+            h = self.gru.step(&rows(&y)?, &h, &rows(masks)?)?;
+            states.push(h.clone());
+        }
+        let states = if steps == 1 {
+            h
+        } else {
+            Tensor::cat(&states, 0)?
+        };
+        let out = self.head.forward(&self.gru_norm.forward(&states)?)?;
+        Ok((out, states))
     }
 }
 
@@ -324,8 +400,22 @@ pub struct ActorCritic {
 }
 
 impl ActorCritic {
+    /// A freshly initialized pair for a scenario, deterministic in `seed`.
+    pub fn for_scenario(params: &WorldParams, seed: u64) -> candle_core::Result<Self> {
+        Self::new(PolicyShape::of(params), &InputScales::of(params), seed)
+    }
+
     /// A freshly initialized pair, deterministic in `seed`.
-    pub fn new(shape: PolicyShape, seed: u64) -> candle_core::Result<Self> {
+    pub fn new(shape: PolicyShape, scales: &InputScales, seed: u64) -> candle_core::Result<Self> {
+        if scales.obs.len() != shape.obs_width || scales.shared.len() != shape.shared_width {
+            candle_core::bail!(
+                "input scales of widths {}/{} for observations of widths {}/{}",
+                scales.obs.len(),
+                scales.shared.len(),
+                shape.obs_width,
+                shape.shared_width
+            );
+        }
         let device = Device::Cpu;
         let mut init = Init {
             rng: Pcg64Mcg::seed_from_u64(seed),
@@ -336,14 +426,16 @@ impl ActorCritic {
             &mut params,
             &mut init,
             "actor",
-            (shape.obs_width, shape.actions),
+            &scales.obs,
+            shape.actions,
             POLICY_HEAD_GAIN,
         )?;
         let critic = RecurrentNet::new(
             &mut params,
             &mut init,
             "critic",
-            (shape.shared_width, 1),
+            &scales.shared,
+            1,
             UNIT_GAIN,
         )?;
         Ok(ActorCritic {
@@ -364,6 +456,60 @@ impl ActorCritic {
     pub fn masks(&self, reset: &[bool]) -> candle_core::Result<Tensor> {
         let m: Vec<f32> = reset.iter().map(|&r| if r { 0.0 } else { 1.0 }).collect();
         Tensor::from_vec(m, (reset.len(), 1), &self.device)
+    }
+}
+
+/// How the critic's output maps to a value in reward units: v = std · output + mean. The learner
+/// normalizes value targets (PopArt); the actors report values un-normalized, so the learner can
+/// bootstrap and compute advantages from a chunk alone. In a weights message this is the
+/// normalizer section: `[mean, std]`, or empty for the identity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ValueScale {
+    pub mean: f32,
+    pub std: f32,
+}
+
+impl Default for ValueScale {
+    fn default() -> Self {
+        ValueScale {
+            mean: 0.0,
+            std: 1.0,
+        }
+    }
+}
+
+impl ValueScale {
+    /// Floats of the normalizer section of a weights message.
+    pub const FLOATS: usize = 2;
+
+    /// The section's floats.
+    pub fn to_normalizer(self) -> [f32; Self::FLOATS] {
+        [self.mean, self.std]
+    }
+
+    /// Reads a normalizer section; the error says what is wrong with it.
+    pub fn from_normalizer(section: &[f32]) -> Result<Self, String> {
+        match *section {
+            [] => Ok(ValueScale::default()),
+            [mean, std] if mean.is_finite() && std.is_finite() && std > 0.0 => {
+                Ok(ValueScale { mean, std })
+            }
+            [mean, std] => Err(format!(
+                "value normalizer (mean {mean}, std {std}) must be finite with std > 0"
+            )),
+            _ => Err(format!(
+                "value normalizer has {} floats, expected 0 or {}",
+                section.len(),
+                Self::FLOATS
+            )),
+        }
+    }
+
+    /// Un-normalizes critic outputs in place.
+    pub fn apply(self, outputs: &mut [f32]) {
+        for v in outputs {
+            *v = self.std * *v + self.mean;
+        }
     }
 }
 
@@ -405,6 +551,19 @@ pub fn zero_state(rows: usize, device: &Device) -> candle_core::Result<Tensor> {
 mod tests {
     use super::*;
 
+    const SHAPE: PolicyShape = PolicyShape {
+        obs_width: 18,
+        shared_width: 72,
+        actions: 7,
+    };
+
+    fn unit_scales() -> InputScales {
+        InputScales {
+            obs: vec![1.0; 18],
+            shared: vec![1.0; 72],
+        }
+    }
+
     /// W Wᵀ (rows ≤ cols) or Wᵀ W (rows > cols), which orthogonal init makes gain² I.
     fn gram(w: &Tensor) -> Vec<Vec<f32>> {
         let (rows, cols) = w.dims2().unwrap();
@@ -418,15 +577,7 @@ mod tests {
 
     #[test]
     fn weights_are_orthogonal_with_the_reference_gains_and_biases_are_zero() {
-        let sut = ActorCritic::new(
-            PolicyShape {
-                obs_width: 18,
-                shared_width: 72,
-                actions: 7,
-            },
-            3,
-        )
-        .unwrap();
+        let sut = ActorCritic::new(SHAPE, &unit_scales(), 3).unwrap();
         let mut checked = 0;
         for (name, var) in sut.params.names().iter().zip(sut.params.vars()) {
             let t = var.as_tensor();
@@ -469,14 +620,9 @@ mod tests {
 
     #[test]
     fn the_same_seed_builds_the_same_network() {
-        let shape = PolicyShape {
-            obs_width: 18,
-            shared_width: 72,
-            actions: 7,
-        };
         let (a, b) = (
-            ActorCritic::new(shape, 5).unwrap(),
-            ActorCritic::new(shape, 5).unwrap(),
+            ActorCritic::new(SHAPE, &unit_scales(), 5).unwrap(),
+            ActorCritic::new(SHAPE, &unit_scales(), 5).unwrap(),
         );
         let (mut wa, mut wb) = (vec![0.0; a.params.len()], vec![0.0; b.params.len()]);
         a.params.write_flat(&mut wa).unwrap();

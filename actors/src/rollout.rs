@@ -18,7 +18,7 @@ use std::sync::Arc;
 use sim::{EpisodeStats, SimConfig, StepBuffers, VecEnv, WorldParams};
 
 use crate::error::Result;
-use crate::policy::{ActorCritic, HIDDEN, PolicyShape, log_softmax, sample_actions, zero_state};
+use crate::policy::{ActorCritic, HIDDEN, ValueScale, log_softmax, sample_actions, zero_state};
 
 /// What one actor collects.
 #[derive(Debug, Clone)]
@@ -40,6 +40,7 @@ pub struct CollectorSettings {
 pub struct Collector {
     env: VecEnv,
     policy: ActorCritic,
+    value_scale: ValueScale,
     rng: Pcg64Mcg,
     dims: ChunkDims,
     level: usize,
@@ -65,12 +66,8 @@ impl Collector {
             settings.sim_threads,
         )?;
         let layout = env.layout();
-        let shape = PolicyShape {
-            obs_width: layout.width(),
-            shared_width: layout.shared_width(),
-            actions: env.params().actions.len(),
-        };
-        let policy = ActorCritic::new(shape, policy_seed)?;
+        let policy = ActorCritic::for_scenario(env.params(), policy_seed)?;
+        let shape = policy.shape;
         let rows = settings.envs * layout.slots();
         let dims = ChunkDims {
             steps: settings.steps as u32,
@@ -88,6 +85,7 @@ impl Collector {
             critic_h: zero_state(rows, &policy.device)?,
             env,
             policy,
+            value_scale: ValueScale::default(),
             rng: Pcg64Mcg::seed_from_u64(settings.seed ^ 0x5eed_ac7e),
             dims,
             level,
@@ -105,6 +103,11 @@ impl Collector {
     /// The policy (to load weights into).
     pub fn policy(&self) -> &ActorCritic {
         &self.policy
+    }
+
+    /// Sets how critic outputs become values (from the weights' normalizer section).
+    pub fn set_value_scale(&mut self, scale: ValueScale) {
+        self.value_scale = scale;
     }
 
     /// Sets the curriculum level of episodes started from now on.
@@ -191,7 +194,9 @@ impl Collector {
             self.policy
                 .critic
                 .step(&self.policy.batch(obs_last, rows)?, &self.critic_h, &mask)?;
-        chunk.values[t_max * rows..].copy_from_slice(&v.flatten_all()?.to_vec1::<f32>()?);
+        let bootstrap = &mut chunk.values[t_max * rows..];
+        bootstrap.copy_from_slice(&v.flatten_all()?.to_vec1::<f32>()?);
+        self.value_scale.apply(bootstrap);
 
         self.carry = Some((
             chunk.obs[t_max * rows * w..].to_vec(),
@@ -235,7 +240,9 @@ impl Collector {
         self.critic_h = critic_h.detach();
         self.starts.fill(false);
         let log_probs = log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?;
-        Ok((log_probs, value.flatten_all()?.to_vec1::<f32>()?))
+        let mut values = value.flatten_all()?.to_vec1::<f32>()?;
+        self.value_scale.apply(&mut values);
+        Ok((log_probs, values))
     }
 
     /// The GRU state as the learner must replay it: zero where an episode starts.

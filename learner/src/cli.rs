@@ -4,7 +4,7 @@ use clap::{Args, Parser, Subcommand};
 use std::ffi::OsString;
 use std::path::PathBuf;
 
-use crate::{bench, simulate};
+use crate::{bench, evaluate, plot, simulate, train};
 
 pub use actor_args::{ActorArgs, ActorLaunch};
 
@@ -18,6 +18,15 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Train a formation policy with MAPPO (defaults: 4 agents in a square, MPE kinematics,
+    /// adaptive curriculum from level 0).
+    Train(TrainArgs),
+    /// Run seeded episodes with a trained policy and print their metrics.
+    Eval(EvalArgs),
+    /// Write a GIF of one episode driven by a trained policy.
+    Render(RenderArgs),
+    /// Draw a run's training curves as PNG files.
+    Plot(PlotArgs),
     /// Run episodes under a controller; write a JSON-lines trace and pictures.
     Sim(SimArgs),
     /// Measure throughput; prints one JSON object per line.
@@ -62,6 +71,121 @@ pub struct SimArgs {
     pub frame: Option<PathBuf>,
 }
 
+/// Options of `relform train`.
+#[derive(Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Scenario configuration (TOML, as for `relform sim`); default: the built-in 4-agent square.
+    #[arg(long, conflicts_with = "resume")]
+    pub config: Option<PathBuf>,
+    /// Training settings (TOML with optional `[rollout]`, `[curriculum]`, `[mappo]` tables;
+    /// docs/METRICS.md lists them); flags override it.
+    #[arg(long, conflicts_with = "resume")]
+    pub train_config: Option<PathBuf>,
+    /// Where the run writes config.toml, metrics.jsonl and its checkpoint.
+    #[arg(long, default_value = "runs/train", conflicts_with = "resume")]
+    pub run_dir: PathBuf,
+    /// Stop after this many env steps (default 10 M; with --resume: a new budget for the run).
+    #[arg(long, value_parser = parse_steps)]
+    pub total_env_steps: Option<u64>,
+    /// Curriculum level to start at (0–4).
+    #[arg(long, conflicts_with = "resume")]
+    pub level: Option<usize>,
+    /// Continue the run in this directory from its checkpoint.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Actor processes (default: one per core).
+    #[arg(long, conflicts_with = "resume")]
+    pub actors: Option<usize>,
+    /// Environments per actor (default 16).
+    #[arg(long, conflicts_with = "resume")]
+    pub envs_per_actor: Option<usize>,
+    /// Seed of the networks, environments and shuffling.
+    #[arg(long, default_value_t = 0, conflicts_with = "resume")]
+    pub seed: u64,
+    /// `adaptive` (raise the level when the return has converged) or a fixed schedule
+    /// `level:steps,...` such as `0:2M,1:2M,2:2M,3:2M,4:4M`.
+    #[arg(long, conflicts_with = "resume")]
+    pub curriculum: Option<String>,
+    /// Actors keep collecting with the newest weights while the learner trains (policy lag ≤ 1)
+    /// instead of waiting for each new policy.
+    #[arg(long = "async", conflicts_with = "resume")]
+    pub r#async: bool,
+    /// A checkpoint every this many iterations (and at the end).
+    #[arg(long, default_value_t = train::DEFAULT_CHECKPOINT_EVERY, conflicts_with = "resume")]
+    pub checkpoint_every: u64,
+    /// Threads of the learner's network computations.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// No progress bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+fn parse_steps(text: &str) -> Result<u64, String> {
+    crate::curriculum::parse_steps(text)
+}
+
+/// Options of `relform eval`.
+#[derive(Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// A run directory or a checkpoint file (e.g. models/mpe-4-square.safetensors).
+    #[arg(long, default_value = DEFAULT_MODEL)]
+    pub checkpoint: PathBuf,
+    /// Scenario to evaluate in (default: the checkpoint's own).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Curriculum level (default: the scenario's).
+    #[arg(long)]
+    pub level: Option<usize>,
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Episode k uses seed + k.
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Sample actions from the policy instead of taking the most probable.
+    #[arg(long)]
+    pub sample: bool,
+    /// One JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Options of `relform render`.
+#[derive(Args, Debug, Clone)]
+pub struct RenderArgs {
+    /// A run directory or a checkpoint file.
+    #[arg(long, default_value = DEFAULT_MODEL)]
+    pub checkpoint: PathBuf,
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub level: Option<usize>,
+    /// The episode's seed.
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    #[arg(long)]
+    pub sample: bool,
+    /// The GIF to write.
+    #[arg(long, default_value = "runs/render/episode.gif")]
+    pub output: PathBuf,
+    /// Draw every k-th step (default: at most 100 frames); it plays in real time either way.
+    #[arg(long)]
+    pub render_every: Option<u32>,
+}
+
+/// Options of `relform plot`.
+#[derive(Args, Debug, Clone)]
+pub struct PlotArgs {
+    /// The run directory (its metrics.jsonl).
+    pub run_dir: PathBuf,
+    /// Where to write the PNGs (default: RUN_DIR/plots).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// The policy shipped with the repository.
+pub const DEFAULT_MODEL: &str = "models/mpe-4-square.safetensors";
+
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
     /// Vectorized simulator steps per second.
@@ -83,6 +207,16 @@ where
     init_logging();
     let cli = Cli::parse_from(args);
     match cli.command {
+        Command::Train(args) => train::run(&args),
+        Command::Eval(args) => evaluate::eval(&args),
+        Command::Render(args) => evaluate::render(&args),
+        Command::Plot(args) => {
+            let out = args.out.unwrap_or_else(|| args.run_dir.join("plots"));
+            for path in plot::plot_run(&args.run_dir.join("metrics.jsonl"), &out)? {
+                println!("{}", path.display());
+            }
+            Ok(())
+        }
         Command::Sim(args) => simulate::run(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
         Command::Bench(BenchCommand::Transport(args)) => bench::transport(&args),

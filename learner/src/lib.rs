@@ -1,11 +1,30 @@
 //! Everything in relform that learns, and the `relform` command line on top of it.
 //!
-//! So far the command line drives the simulator: `relform sim` runs episodes under a controller
-//! and writes traces and pictures, `relform bench sim` measures the vectorized simulator's
-//! throughput. [`transport`] is the learner's receiving side of the shared-memory rollouts; the
-//! MAPPO learner trains on what it receives.
+//! [`train`] runs the loop: [`transport`] receives rollout chunks from the actor processes in
+//! shared memory, [`mappo`] updates the networks ([`gae`], [`popart`], [`optim`]),
+//! [`curriculum`] raises the obstacle level, [`metrics`] and [`checkpoint`] record the run
+//! ([`run_config`] is what it is made of). [`evaluate`] drives trained policies, [`plot`] draws
+//! a run's curves; `relform sim` and `relform bench` drive the simulator and measure throughput.
+
+/// mimalloc instead of glibc's allocator in every program built on this crate (`relform` and
+/// the test binary alike): the learner's tensors are larger than glibc's mmap threshold, so
+/// glibc maps and page-faults fresh memory for nearly every op of an update (an update took
+/// 7.8 s with glibc, 6.3 s with mimalloc, on 12 800 samples × 10 epochs).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 pub mod bench;
+pub mod checkpoint;
 pub mod cli;
+pub mod curriculum;
+pub mod evaluate;
+pub mod gae;
+pub mod mappo;
+pub mod metrics;
+pub mod optim;
+pub mod plot;
+pub mod popart;
+pub mod run_config;
 mod simulate;
+pub mod train;
 pub mod transport;

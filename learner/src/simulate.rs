@@ -29,6 +29,17 @@ pub(crate) fn load_config(
 /// Frames of an episode's GIF unless `--render-every` says otherwise.
 const MAX_GIF_FRAMES: u32 = 100;
 
+/// (draw every k-th step, milliseconds per frame) of a GIF of `world`'s episodes that plays in
+/// real time: every `render_every` steps, or so that an episode has at most 100 frames.
+pub(crate) fn gif_timing(world: &World, render_every: Option<u32>) -> (u32, u32) {
+    let episode_length = world.params().config().scenario.episode_length;
+    let every = render_every
+        .unwrap_or(episode_length.div_ceil(MAX_GIF_FRAMES))
+        .max(1);
+    let frame_ms = (world.params().kinematics.dt * every as f32 * 1000.0) as u32;
+    (every, frame_ms)
+}
+
 pub(crate) fn run(args: &SimArgs) -> anyhow::Result<()> {
     let config = load_config(args.config.as_deref(), args.level)?;
     let mut controller: Box<dyn Controller> = match args.controller.as_str() {
@@ -47,12 +58,7 @@ pub(crate) fn run(args: &SimArgs) -> anyhow::Result<()> {
         }
     }
     let mut trace = TraceWriter::create(&args.trace)?;
-    let episode_length = world.params().config().scenario.episode_length;
-    let every = args
-        .render_every
-        .unwrap_or(episode_length.div_ceil(MAX_GIF_FRAMES))
-        .max(1);
-    let frame_ms = (world.params().kinematics.dt * every as f32 * 1000.0) as u32;
+    let (every, frame_ms) = gif_timing(&world, args.render_every);
     let mut gif = args
         .render
         .as_deref()

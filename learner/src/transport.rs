@@ -20,6 +20,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use std::ffi::OsString;
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -299,6 +300,9 @@ impl Transport {
             .arg("--actor-id")
             .arg(actor.to_string())
             .stdin(Stdio::null())
+            // Its own process group: a Ctrl-C in the terminal reaches the learner alone, which
+            // checkpoints and then stops the actors in order.
+            .process_group(0)
             .spawn()
             .map_err(|source| TransportError::Spawn {
                 actor,

@@ -3,7 +3,7 @@
 //!
 //! The payload is `params` floats of network parameters, in the order the network definition
 //! documents (`actors::policy`), followed by `normalizer` floats of whatever inference needs
-//! besides the parameters (observation-normalizer statistics).
+//! besides the parameters (the value normalizer's mean and std, `actors::policy::ValueScale`).
 
 use iceoryx2::prelude::ZeroCopySend;
 

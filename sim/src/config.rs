@@ -107,7 +107,11 @@ pub struct FormationConfig {
     /// eq. 2 rotates only). (default: false.)
     pub allow_reflection: bool,
     /// Minimize E over the assignment of agents to slots (exact, over all permutations; at most
-    /// 8 agents). (default: false — agent i holds slot i.)
+    /// 8 agents). (default: true — agents that share one policy and see only relative
+    /// information cannot tell which vertex is theirs, so which one takes which must not
+    /// matter: with agent i bound to slot i, a parameter-shared MAPPO policy plateaued at
+    /// E/G ≈ 0.7 where the free assignment reached 0.27 at the same 64 k env steps. False binds
+    /// agent i to slot i, for separated per-agent policies and asymmetric formations.)
     pub optimal_assignment: bool,
 }
 
@@ -292,7 +296,7 @@ impl Default for FormationConfig {
             points: Vec::new(),
             presets: Vec::new(),
             allow_reflection: false,
-            optimal_assignment: false,
+            optimal_assignment: true,
         }
     }
 }

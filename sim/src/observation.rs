@@ -79,4 +79,35 @@ impl ObsLayout {
     pub fn shared_width(&self) -> usize {
         self.slots * self.width()
     }
+
+    /// A factor per feature of an observation that brings it to order one, for the networks'
+    /// observation normalization (paper §IV-A): each range divided by the characteristic length
+    /// of what it measures, bearings and presence flags as they are. The input LayerNorm then
+    /// normalizes features of one scale; raw, the destination range (tens of metres) would
+    /// dominate its statistics and squash the neighbour ranges (metres) toward zero.
+    pub fn feature_scales(&self, lengths: FeatureLengths) -> Vec<f32> {
+        let mut scales = vec![1.0; self.width()];
+        for k in 0..self.slots - 1 {
+            scales[self.neighbour(k).start] = 1.0 / lengths.neighbour;
+        }
+        scales[self.destination().start] = 1.0 / lengths.destination;
+        scales[self.lidar().start] = 1.0 / lengths.lidar;
+        scales
+    }
+
+    /// The same for a shared observation: the scales of each slot's block.
+    pub fn shared_feature_scales(&self, lengths: FeatureLengths) -> Vec<f32> {
+        self.feature_scales(lengths).repeat(self.slots)
+    }
+}
+
+/// Characteristic lengths of the ranges an observation holds, m.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeatureLengths {
+    /// Of neighbour ranges: the ideal formation's largest distance, √G(q).
+    pub neighbour: f32,
+    /// Of the destination range: the farthest a destination is placed.
+    pub destination: f32,
+    /// Of the lidar return: the lidar's range.
+    pub lidar: f32,
 }

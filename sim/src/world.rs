@@ -24,7 +24,7 @@ use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
 use crate::lidar::{Circle, Lidar, Nearest, NearestReturn, ObstacleGrid, Target};
-use crate::observation::ObsLayout;
+use crate::observation::{FeatureLengths, ObsLayout};
 use crate::stats::{EpisodeAccumulator, EpisodeStats};
 
 /// Everything derived once from a validated configuration and shared by all environments.
@@ -113,6 +113,20 @@ impl WorldParams {
     /// The ideal formation for a team of `n` agents.
     pub fn ideal(&self, n: usize) -> Option<&IdealFormation> {
         self.ideals.get(n).and_then(Option::as_ref)
+    }
+
+    /// The characteristic lengths of this scenario's observed ranges
+    /// ([`ObsLayout::feature_scales`]).
+    pub fn feature_lengths(&self) -> FeatureLengths {
+        let c = &self.config;
+        let team = self
+            .ideal(c.agents)
+            .map_or(c.formation.side as f64, |q| q.scale().sqrt());
+        FeatureLengths {
+            neighbour: team as f32,
+            destination: c.scenario.destination_distance[1],
+            lidar: c.lidar.range,
+        }
     }
 }
 

@@ -58,6 +58,9 @@ pub fn sim(args: &SimBenchArgs) -> anyhow::Result<()> {
     let mut config = load_config(args.config.as_deref(), Some(args.level))?;
     config.agents = args.agents;
     config.lidar.rays = args.rays;
+    // Agent i bound to slot i, as docs/BENCHMARKS.md measured: the peers compute no formation
+    // error at all, and the permutation search would add E's cost N! times.
+    config.formation.optimal_assignment = false;
     config.validate()?;
     let params = Arc::new(WorldParams::new(config)?);
     for &threads in &args.threads {

@@ -1,0 +1,431 @@
+//! Checkpoints: one safetensors file that holds everything a run needs to go on, or an
+//! evaluation needs to run the policy.
+//!
+//! Tensors: `params.<name>` for every network parameter (`actors::policy` names), and
+//! `adam.first.<name>` / `adam.second.<name>` for the optimizer's moments. The safetensors
+//! metadata key `relform` holds a JSON [`TrainerState`]: counters, Adam step counts, value
+//! normalizer, curriculum, the learner's RNG, and the resolved run configuration as TOML — so a
+//! checkpoint file alone (such as the shipped `models/*.safetensors`) rebuilds its network.
+//!
+//! Writes are atomic: the file is written and synced under a temporary name in the same
+//! directory, then renamed over the old one, and the directory is synced; a process killed at
+//! any point leaves either the old checkpoint or the new one, never half of one.
+
+use anyhow::{Context, bail};
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use actors::policy::{ActorCritic, ParamSet};
+use candle_core::Tensor;
+
+use crate::curriculum::Curriculum;
+use crate::mappo::Mappo;
+use crate::popart::{NormalizerState, ValueNormalization};
+use crate::run_config::RunConfig;
+
+/// Version of the checkpoint format.
+pub const FORMAT: u32 = 1;
+/// The checkpoint's file name in a run directory.
+pub const FILE_NAME: &str = "checkpoint.safetensors";
+const METADATA_KEY: &str = "relform";
+
+/// Everything besides tensors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainerState {
+    pub format: u32,
+    /// Iterations completed.
+    pub iteration: u64,
+    pub env_steps: u64,
+    pub agent_steps: u64,
+    /// Version of the policy the parameters are.
+    pub policy_version: u64,
+    pub adam_steps_actor: u64,
+    pub adam_steps_critic: u64,
+    pub normalizer_kind: ValueNormalization,
+    pub normalizer: NormalizerState,
+    pub curriculum: Curriculum,
+    pub rng: rand_pcg::Pcg64Mcg,
+    /// Wall-clock seconds of training before this checkpoint (over all resumptions).
+    pub wall_s: f64,
+    /// The run's resolved configuration (`config.toml`).
+    pub config_toml: String,
+}
+
+/// The path of the checkpoint `path` names: a run directory or a file.
+pub fn resolve(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join(FILE_NAME)
+    } else {
+        path.to_path_buf()
+    }
+}
+
+/// Writes `mappo`'s networks and optimizers and `state` to `path`, atomically.
+pub fn save(path: &Path, mappo: &Mappo, state: &TrainerState) -> anyhow::Result<()> {
+    let mut tensors: Vec<(String, Vec<f32>, Vec<usize>)> = Vec::new();
+    let params = &mappo.net.params;
+    for (name, var) in params.names().iter().zip(params.vars()) {
+        tensors.push((
+            format!("params.{name}"),
+            values(var.as_tensor())?,
+            var.dims().to_vec(),
+        ));
+    }
+    // The actor's optimizer holds the actor's parameters and the critic's the rest, in the
+    // networks' order, which is the order of `names`.
+    let (actor, critic) = (mappo.actor_adam.moments(), mappo.critic_adam.moments());
+    for (which, actor_m, critic_m) in [("first", actor.0, critic.0), ("second", actor.1, critic.1)]
+    {
+        for (name, m) in params.names().iter().zip(actor_m.iter().chain(critic_m)) {
+            tensors.push((
+                format!("adam.{which}.{name}"),
+                values(m)?,
+                m.dims().to_vec(),
+            ));
+        }
+    }
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, v, _)| bytemuck::cast_slice::<f32, u8>(v).to_vec())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, _, shape), data)| {
+            Ok((
+                name.clone(),
+                TensorView::new(Dtype::F32, shape.clone(), data)?,
+            ))
+        })
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    let metadata = HashMap::from([(METADATA_KEY.to_string(), serde_json::to_string(state)?)]);
+    let file = safetensors::serialize(views, Some(metadata))?;
+    write_atomically(path, &file)
+}
+
+fn values(t: &Tensor) -> anyhow::Result<Vec<f32>> {
+    Ok(t.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// Writes `bytes` to `path` through a synced temporary file and a rename.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let name = path.file_name().context("a checkpoint path names a file")?;
+    let temp = dir.join(format!(".{}.partial", name.to_string_lossy()));
+    let mut file =
+        std::fs::File::create(&temp).with_context(|| format!("creating {}", temp.display()))?;
+    file.write_all(bytes)?;
+    file.sync_all()?;
+    drop(file);
+    std::fs::rename(&temp, path)
+        .with_context(|| format!("renaming {} to {}", temp.display(), path.display()))?;
+    std::fs::File::open(dir)?.sync_all()?;
+    Ok(())
+}
+
+/// A checkpoint read back.
+pub struct Checkpoint {
+    pub path: PathBuf,
+    pub state: TrainerState,
+    pub config: RunConfig,
+    tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+impl Checkpoint {
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let path = resolve(path);
+        let bytes = std::fs::read(&path)
+            .with_context(|| format!("reading checkpoint {}", path.display()))?;
+        let what = || format!("checkpoint {}", path.display());
+        let file = SafeTensors::deserialize(&bytes).with_context(what)?;
+        let (_, header) = SafeTensors::read_metadata(&bytes).with_context(what)?;
+        let json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(METADATA_KEY))
+            .with_context(|| {
+                format!(
+                    "{}: no `{METADATA_KEY}` metadata (not a relform checkpoint)",
+                    what()
+                )
+            })?;
+        let state: TrainerState = serde_json::from_str(json).with_context(what)?;
+        if state.format != FORMAT {
+            bail!(
+                "{}: format {}, this relform reads format {FORMAT}",
+                what(),
+                state.format
+            );
+        }
+        let config = RunConfig::from_toml(
+            &state.config_toml,
+            &format!("{} (its configuration)", what()),
+        )?;
+        let mut tensors = HashMap::new();
+        for (name, view) in file.tensors() {
+            if view.dtype() != Dtype::F32 {
+                bail!(
+                    "{}: tensor `{name}` is {:?}, expected F32",
+                    what(),
+                    view.dtype()
+                );
+            }
+            let data: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            tensors.insert(name, (view.shape().to_vec(), data));
+        }
+        Ok(Checkpoint {
+            path,
+            state,
+            config,
+            tensors,
+        })
+    }
+
+    /// A network holding the checkpoint's parameters, built for the scenario it was trained in
+    /// (its shape and input scales come from there).
+    pub fn network(&self) -> anyhow::Result<ActorCritic> {
+        let net = network_for(&self.config.sim, 0)?;
+        self.load_params(&net.params)?;
+        Ok(net)
+    }
+
+    /// Copies the parameters into `params`; a missing or differently shaped tensor is an error
+    /// naming it.
+    pub fn load_params(&self, params: &ParamSet) -> anyhow::Result<()> {
+        for (name, var) in params.names().iter().zip(params.vars()) {
+            var.set(&self.tensor(&format!("params.{name}"), var.dims())?)?;
+        }
+        Ok(())
+    }
+
+    fn tensor(&self, name: &str, dims: &[usize]) -> anyhow::Result<Tensor> {
+        let (shape, data) = self.tensors.get(name).with_context(|| {
+            format!(
+                "checkpoint {} has no tensor `{name}`: it was made for another network",
+                self.path.display()
+            )
+        })?;
+        if shape != dims {
+            bail!(
+                "checkpoint {}: tensor `{name}` has shape {shape:?}, the network has {dims:?} (a different scenario or network shape)",
+                self.path.display()
+            );
+        }
+        Ok(Tensor::from_slice(data, dims, &candle_core::Device::Cpu)?)
+    }
+
+    /// Restores networks, optimizers and normalizer into `mappo`.
+    pub fn restore(&self, mappo: &mut Mappo) -> anyhow::Result<()> {
+        self.load_params(&mappo.net.params)?;
+        let names: Vec<String> = mappo.net.params.names().to_vec();
+        let dims: Vec<Vec<usize>> = mappo
+            .net
+            .params
+            .vars()
+            .iter()
+            .map(|v| v.dims().to_vec())
+            .collect();
+        let moments = |which: &str, range: std::ops::Range<usize>| -> anyhow::Result<Vec<Tensor>> {
+            range
+                .map(|k| self.tensor(&format!("adam.{which}.{}", names[k]), &dims[k]))
+                .collect()
+        };
+        let actors = names.iter().take_while(|n| n.starts_with("actor.")).count();
+        let s = &self.state;
+        mappo.actor_adam.restore(
+            moments("first", 0..actors)?,
+            moments("second", 0..actors)?,
+            s.adam_steps_actor,
+        )?;
+        mappo.critic_adam.restore(
+            moments("first", actors..names.len())?,
+            moments("second", actors..names.len())?,
+            s.adam_steps_critic,
+        )?;
+        if mappo.normalizer.kind() != s.normalizer_kind {
+            bail!(
+                "checkpoint {}: value normalization {:?}, the run is configured for {:?}",
+                self.path.display(),
+                s.normalizer_kind,
+                mappo.normalizer.kind()
+            );
+        }
+        mappo.normalizer.restore(s.normalizer);
+        Ok(())
+    }
+}
+
+/// A freshly initialized network for a scenario.
+pub fn network_for(config: &sim::SimConfig, seed: u64) -> anyhow::Result<ActorCritic> {
+    let params = sim::WorldParams::new(config.clone())?;
+    Ok(ActorCritic::for_scenario(&params, seed)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::curriculum::CurriculumPlan;
+    use crate::mappo::MappoConfig;
+    use crate::run_config::RolloutConfig;
+    use rand::SeedableRng;
+
+    fn run_config(sim: sim::SimConfig) -> RunConfig {
+        RunConfig {
+            seed: 3,
+            total_env_steps: 1000,
+            checkpoint_every: 1,
+            rollout: RolloutConfig::default(),
+            curriculum: CurriculumPlan::default(),
+            mappo: MappoConfig::default(),
+            sim,
+        }
+    }
+
+    fn mappo(sim: &sim::SimConfig, seed: u64) -> Mappo {
+        Mappo::new(MappoConfig::default(), network_for(sim, seed).unwrap()).unwrap()
+    }
+
+    fn state(config: &RunConfig, m: &Mappo) -> TrainerState {
+        TrainerState {
+            format: FORMAT,
+            iteration: 7,
+            env_steps: 22_400,
+            agent_steps: 89_600,
+            policy_version: 7,
+            adam_steps_actor: m.actor_adam.steps(),
+            adam_steps_critic: m.critic_adam.steps(),
+            normalizer_kind: m.normalizer.kind(),
+            normalizer: m.normalizer.state(),
+            curriculum: Curriculum::new(config.curriculum.clone(), 2),
+            rng: rand_pcg::Pcg64Mcg::seed_from_u64(11),
+            wall_s: 12.5,
+            config_toml: config.to_toml().unwrap(),
+        }
+    }
+
+    fn temp_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("relform-ckpt-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    fn all_values(ts: &[Tensor]) -> Vec<Vec<f32>> {
+        ts.iter().map(|t| values(t).unwrap()).collect()
+    }
+
+    #[test]
+    fn a_checkpoint_restores_networks_moments_normalizer_and_counters() {
+        let sim = sim::SimConfig::default();
+        let config = run_config(sim.clone());
+        let mut saved = mappo(&sim, 1);
+        // Moments and normalizer that are not their initial values.
+        let (first, second): (Vec<Tensor>, Vec<Tensor>) = saved
+            .net
+            .params
+            .vars()
+            .iter()
+            .map(|v| {
+                (
+                    v.as_tensor().affine(0.5, 0.1).unwrap(),
+                    v.as_tensor().sqr().unwrap(),
+                )
+            })
+            .unzip();
+        let actors = saved
+            .net
+            .params
+            .names()
+            .iter()
+            .filter(|n| n.starts_with("actor."))
+            .count();
+        saved
+            .actor_adam
+            .restore(first[..actors].to_vec(), second[..actors].to_vec(), 5)
+            .unwrap();
+        saved
+            .critic_adam
+            .restore(first[actors..].to_vec(), second[actors..].to_vec(), 6)
+            .unwrap();
+        let head = (
+            saved.net.params.var("critic.head.weight").unwrap().clone(),
+            saved.net.params.var("critic.head.bias").unwrap().clone(),
+        );
+        saved
+            .normalizer
+            .update(&[3.0, 9.0, -4.0], (&head.0, &head.1))
+            .unwrap();
+        let dir = temp_dir("roundtrip");
+        let path = dir.join(FILE_NAME);
+        let written = state(&config, &saved);
+        save(&path, &saved, &written).unwrap();
+        assert!(!dir.join(format!(".{FILE_NAME}.partial")).exists());
+
+        let ckpt = Checkpoint::load(&dir).unwrap();
+        let mut restored = mappo(&sim, 2);
+        ckpt.restore(&mut restored).unwrap();
+        let flat = |m: &Mappo| {
+            let mut v = vec![0.0; m.net.params.len()];
+            m.net.params.write_flat(&mut v).unwrap();
+            v
+        };
+        assert_eq!(flat(&saved), flat(&restored));
+        for (a, b) in [
+            (&saved.actor_adam, &restored.actor_adam),
+            (&saved.critic_adam, &restored.critic_adam),
+        ] {
+            assert_eq!(all_values(a.moments().0), all_values(b.moments().0));
+            assert_eq!(all_values(a.moments().1), all_values(b.moments().1));
+            assert_eq!(a.steps(), b.steps());
+        }
+        assert_eq!(saved.normalizer.state(), restored.normalizer.state());
+        assert_eq!(ckpt.state.env_steps, 22_400);
+        assert_eq!(ckpt.state.curriculum.level, 2);
+        assert_eq!(ckpt.config, config);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_checkpoint_of_another_network_shape_is_refused_naming_the_tensor() {
+        let sim = sim::SimConfig::default();
+        let config = run_config(sim.clone());
+        let saved = mappo(&sim, 1);
+        let dir = temp_dir("mismatch");
+        save(&dir.join(FILE_NAME), &saved, &state(&config, &saved)).unwrap();
+        let mut other_sim = sim.clone();
+        other_sim.agents = 5;
+        let err = Checkpoint::load(&dir)
+            .unwrap()
+            .restore(&mut mappo(&other_sim, 1))
+            .unwrap_err();
+        let text = format!("{err:#}");
+        assert!(
+            text.contains("actor.input_norm.weight") && text.contains("shape"),
+            "{text}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn garbage_and_missing_files_are_clear_errors() {
+        let dir = temp_dir("garbage");
+        let path = dir.join(FILE_NAME);
+        std::fs::write(&path, b"not a checkpoint").unwrap();
+        let text = format!("{:#}", Checkpoint::load(&path).err().unwrap());
+        assert!(text.contains(&path.display().to_string()), "{text}");
+        let text = format!("{:#}", Checkpoint::load(&dir.join("none")).err().unwrap());
+        assert!(text.contains("reading checkpoint"), "{text}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

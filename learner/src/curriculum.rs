@@ -1,0 +1,293 @@
+//! Curriculum escalation (paper §III-C, §IV-C.4): training starts at an obstacle-free level and
+//! moves to denser obstacle fields (levels 0–4, densities in `sim`'s `[curriculum]`) once the
+//! policy has mastered the current one.
+//!
+//! Two plans:
+//! - **Adaptive** (the paper's): after every iteration, the mean return of the episodes that ran
+//!   at the current level is recorded. The level is raised when (a) at least `min_steps_per_level`
+//!   env steps were spent at it, (b) `2·window` iterations with episodes were recorded there, and
+//!   (c) the moving average has converged: with M₁ the mean of the last `window` iterations'
+//!   returns and M₀ the mean of the `window` before them, (M₁ − M₀) / max(|M₀|, 1) < `epsilon`.
+//! - **Fixed**: a schedule `level:steps,...`, for scripted sweeps; the last level stays.
+
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// The highest curriculum level.
+pub const MAX_LEVEL: usize = 4;
+
+/// The adaptive rule's parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EscalationRule {
+    /// Relative improvement of the return's moving average under which it counts as converged.
+    /// (default 0.02.)
+    pub epsilon: f64,
+    /// Iterations in each of the two moving-average windows. (default 10.)
+    pub window: usize,
+    /// Env steps at a level before it may be left. (default 200 000.)
+    pub min_steps_per_level: u64,
+    /// The level training stops escalating at. (default 4.)
+    pub max_level: usize,
+}
+
+impl Default for EscalationRule {
+    fn default() -> Self {
+        EscalationRule {
+            epsilon: 0.02,
+            window: 10,
+            min_steps_per_level: 200_000,
+            max_level: MAX_LEVEL,
+        }
+    }
+}
+
+/// How the level moves.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CurriculumPlan {
+    Adaptive(EscalationRule),
+    /// (level, env steps at it), in order.
+    Fixed(Vec<(usize, u64)>),
+}
+
+impl Default for CurriculumPlan {
+    fn default() -> Self {
+        CurriculumPlan::Adaptive(EscalationRule::default())
+    }
+}
+
+impl CurriculumPlan {
+    /// Parses `adaptive` or a fixed schedule `0:2M,1:500k,2:1500000` (k and M multiply by 10³ and
+    /// 10⁶).
+    pub fn parse(text: &str) -> Result<Self, String> {
+        if text == "adaptive" {
+            return Ok(CurriculumPlan::default());
+        }
+        let mut schedule = Vec::new();
+        for item in text.split(',') {
+            let (level, steps) = item.split_once(':').ok_or_else(|| {
+                format!("--curriculum: `{item}` is not `level:steps` (or use `adaptive`)")
+            })?;
+            let level: usize = level
+                .trim()
+                .parse()
+                .map_err(|_| format!("--curriculum: level `{level}` is not a number"))?;
+            if level > MAX_LEVEL {
+                return Err(format!("--curriculum: level {level} is above {MAX_LEVEL}"));
+            }
+            schedule.push((level, parse_steps(steps.trim())?));
+        }
+        Ok(CurriculumPlan::Fixed(schedule))
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        match self {
+            CurriculumPlan::Adaptive(r) => {
+                if !(r.epsilon.is_finite()) {
+                    return Err(format!(
+                        "curriculum epsilon = {}: must be finite",
+                        r.epsilon
+                    ));
+                }
+                if r.window == 0 {
+                    return Err("curriculum window = 0: must be ≥ 1".into());
+                }
+                if r.max_level > MAX_LEVEL {
+                    return Err(format!(
+                        "curriculum max_level = {}: must be ≤ {MAX_LEVEL}",
+                        r.max_level
+                    ));
+                }
+                Ok(())
+            }
+            CurriculumPlan::Fixed(s) if s.is_empty() => Err("curriculum schedule is empty".into()),
+            CurriculumPlan::Fixed(_) => Ok(()),
+        }
+    }
+}
+
+/// `2M`, `500k`, `1500000`.
+pub fn parse_steps(text: &str) -> Result<u64, String> {
+    let (digits, factor) = match text.chars().last() {
+        Some('M' | 'm') => (&text[..text.len() - 1], 1e6),
+        Some('k' | 'K') => (&text[..text.len() - 1], 1e3),
+        _ => (text, 1.0),
+    };
+    let value: f64 = digits
+        .parse()
+        .map_err(|_| format!("`{text}` is not a step count (e.g. 2M, 500k, 1500000)"))?;
+    if !(value >= 0.0 && value.is_finite()) {
+        return Err(format!("`{text}` is not a step count"));
+    }
+    Ok((value * factor).round() as u64)
+}
+
+/// A level change, for the log and the metrics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Transition {
+    pub from: usize,
+    pub to: usize,
+    pub env_steps: u64,
+    pub iteration: u64,
+}
+
+/// The controller's state (all of it is checkpointed).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Curriculum {
+    pub plan: CurriculumPlan,
+    pub level: usize,
+    /// Env steps spent at the current level.
+    pub steps_at_level: u64,
+    /// Env steps at each level so far (index = level).
+    pub steps_per_level: Vec<u64>,
+    /// Mean returns of the last 2·window iterations at this level (adaptive plan).
+    returns: VecDeque<f64>,
+    pub transitions: Vec<Transition>,
+    /// Position in a fixed schedule.
+    stage: usize,
+}
+
+impl Curriculum {
+    /// Starts at `level` (the adaptive plan) or at the schedule's first level.
+    pub fn new(plan: CurriculumPlan, level: usize) -> Self {
+        let level = match &plan {
+            CurriculumPlan::Fixed(s) => s[0].0,
+            CurriculumPlan::Adaptive(_) => level,
+        };
+        Curriculum {
+            plan,
+            level,
+            steps_at_level: 0,
+            steps_per_level: vec![0; MAX_LEVEL + 1],
+            returns: VecDeque::new(),
+            transitions: Vec::new(),
+            stage: 0,
+        }
+    }
+
+    /// Records an iteration of `env_steps` steps whose finished episodes at the current level
+    /// had mean return `mean_return` (None: none finished), and returns the transition if the
+    /// level changes. `total_steps` and `iteration` are the counters after it.
+    pub fn observe(
+        &mut self,
+        env_steps: u64,
+        mean_return: Option<f64>,
+        total_steps: u64,
+        iteration: u64,
+    ) -> Option<Transition> {
+        self.steps_at_level += env_steps;
+        self.steps_per_level[self.level] += env_steps;
+        let next = match &self.plan {
+            CurriculumPlan::Fixed(schedule) => {
+                let (_, budget) = schedule[self.stage];
+                if self.steps_at_level >= budget && self.stage + 1 < schedule.len() {
+                    self.stage += 1;
+                    Some(schedule[self.stage].0)
+                } else {
+                    None
+                }
+            }
+            CurriculumPlan::Adaptive(rule) => {
+                if let Some(r) = mean_return {
+                    self.returns.push_back(r);
+                    while self.returns.len() > 2 * rule.window {
+                        self.returns.pop_front();
+                    }
+                }
+                (self.level < rule.max_level
+                    && self.steps_at_level >= rule.min_steps_per_level
+                    && self.returns.len() == 2 * rule.window
+                    && {
+                        let w = rule.window as f64;
+                        let older: f64 = self.returns.iter().take(rule.window).sum::<f64>() / w;
+                        let newer: f64 = self.returns.iter().skip(rule.window).sum::<f64>() / w;
+                        (newer - older) / older.abs().max(1.0) < rule.epsilon
+                    })
+                .then_some(self.level + 1)
+            }
+        };
+        let to = next.filter(|&to| to != self.level)?;
+        let transition = Transition {
+            from: self.level,
+            to,
+            env_steps: total_steps,
+            iteration,
+        };
+        self.level = to;
+        self.steps_at_level = 0;
+        self.returns.clear();
+        self.transitions.push(transition.clone());
+        Some(transition)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedules_parse_with_suffixes_and_bad_ones_are_named() {
+        assert_eq!(
+            CurriculumPlan::parse("0:2M,1:500k,3:1500").unwrap(),
+            CurriculumPlan::Fixed(vec![(0, 2_000_000), (1, 500_000), (3, 1500)])
+        );
+        assert!(
+            CurriculumPlan::parse("0-2M")
+                .unwrap_err()
+                .contains("`0-2M`")
+        );
+        assert!(
+            CurriculumPlan::parse("7:1M")
+                .unwrap_err()
+                .contains("level 7")
+        );
+        assert!(
+            CurriculumPlan::parse("1:lots")
+                .unwrap_err()
+                .contains("`lots`")
+        );
+    }
+
+    #[test]
+    fn a_fixed_schedule_moves_on_when_a_stage_is_spent_and_keeps_its_last_level() {
+        let mut sut = Curriculum::new(CurriculumPlan::parse("0:100,2:50").unwrap(), 0);
+        assert_eq!(sut.observe(60, None, 60, 1), None);
+        let t = sut.observe(60, None, 120, 2).unwrap();
+        assert_eq!((t.from, t.to, t.env_steps), (0, 2, 120));
+        assert_eq!(sut.observe(1000, None, 1120, 3), None);
+        assert_eq!(sut.level, 2);
+        assert_eq!(sut.steps_per_level, vec![120, 0, 1000, 0, 0]);
+    }
+
+    #[test]
+    fn the_adaptive_rule_waits_for_a_plateau_and_the_minimum_steps() {
+        let rule = EscalationRule {
+            epsilon: 0.05,
+            window: 3,
+            min_steps_per_level: 1000,
+            max_level: 1,
+        };
+        let mut sut = Curriculum::new(CurriculumPlan::Adaptive(rule), 0);
+        // Improving returns: no escalation even after the minimum steps.
+        for (k, r) in [-100.0, -80.0, -60.0, -40.0, -30.0, -20.0]
+            .iter()
+            .enumerate()
+        {
+            assert_eq!(
+                sut.observe(500, Some(*r), 500 * (k as u64 + 1), k as u64),
+                None
+            );
+        }
+        // A plateau: 3 + 3 iterations within 5 %.
+        let mut escalated = None;
+        for k in 0..6 {
+            escalated = escalated.or(sut.observe(500, Some(-10.0), 0, 6 + k));
+        }
+        assert_eq!(escalated.map(|t| (t.from, t.to)), Some((0, 1)));
+        // At max_level it stays.
+        for k in 0..20 {
+            assert_eq!(sut.observe(500, Some(-10.0), 0, 20 + k), None);
+        }
+    }
+}

@@ -1,0 +1,943 @@
+//! Recurrent MAPPO (Yu et al. 2022, "The Surprising Effectiveness of PPO in Cooperative
+//! Multi-Agent Games"), as the paper trains its formation policies (§IV-A): one update, top to
+//! bottom.
+//!
+//! 1. **Advantages** (`gae`): per agent row of every chunk, with the values the actors stored.
+//! 2. **Value normalization** (`popart`): the batch's targets update (μ, σ); PopArt rescales the
+//!    critic's head so its predictions are preserved.
+//! 3. **Recurrent data chunks**: every rollout chunk of T steps is cut into T / L sequences of
+//!    L = `data_chunk_length` steps. A sequence starts from the GRU state the behaviour policy
+//!    had there: the chunk carries it at step 0; at step kL it is recomputed by running the
+//!    networks over the chunk (without gradients) from that state — in sync mode the very
+//!    behaviour network, so the recomputation is exact. Masks reset the state at episode starts.
+//! 4. **Epochs**: `epochs` passes over the batch, in `minibatches` random groups of sequences,
+//!    each minimizing
+//!    L = −E[min(ρ Â, clip(ρ, 1 ± ε) Â)] − c_H E[H(π)] + c_V E[max(ℓ(G̃ − V), ℓ(G̃ − V_clip))],
+//!    ρ = π(a|o) / π_old(a|o), Â advantages normalized over active agents, G̃ = (G − μ) / σ,
+//!    V_clip = Ṽ_old + clip(V − Ṽ_old, ±ε), ℓ the Huber loss of width δ. Every expectation is a
+//!    mean over the samples whose agent is active (death masks), and nothing else.
+//! 5. **Gradients**: one backward pass; actor and critic each have their gradient clipped to a
+//!    global L2 norm (PyTorch's `clip_grad_norm_`) and their own Adam, as in the reference.
+
+use candle_core::{D, DType, Device, Tensor, Var};
+use rand::seq::SliceRandom;
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+
+use actors::policy::{ActorCritic, log_softmax};
+use shm_schema::rollout_chunk::ChunkView;
+
+use crate::gae;
+use crate::optim::{Adam, AdamConfig, clip_factor, gradient_norm};
+use crate::popart::{ValueNormalization, ValueNormalizer};
+
+/// The hyperparameters of MAPPO. Defaults: the paper (§IV-A) where it states a value, otherwise
+/// the MAPPO reference implementation's (`on-policy`, `config.py`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MappoConfig {
+    /// Discount γ. (default 0.99: reference.)
+    pub gamma: f32,
+    /// GAE λ. (default 0.95: reference.)
+    pub gae_lambda: f32,
+    /// PPO ratio clip ε, also the value clip. (default 0.2: reference.)
+    pub clip: f32,
+    /// Huber width δ of the value loss. (default 10: reference.)
+    pub huber_delta: f32,
+    /// Entropy coefficient c_H. (default 0.01: reference.)
+    pub entropy_coef: f32,
+    /// Value-loss coefficient c_V. (default 1: reference.)
+    pub value_loss_coef: f32,
+    /// PPO epochs per batch. (default 10: reference's MPE setting.)
+    pub epochs: usize,
+    /// Minibatches per epoch. (default 1: reference's MPE setting.)
+    pub minibatches: usize,
+    /// Global gradient-norm clip, per network. (default 10: reference.)
+    pub max_grad_norm: f64,
+    /// Steps of a recurrent training sequence L. (default 10: reference.)
+    pub data_chunk_length: usize,
+    /// Adam of both networks. (default lr 7e-4: reference; β1 0.9, β2 0.98, ε 1e-3: paper.)
+    pub adam: AdamConfig,
+    /// Value normalization. (default PopArt: paper.)
+    pub value_normalization: ValueNormalization,
+    /// β of the normalizer's running statistics. (default 0.99999: reference.)
+    pub normalizer_beta: f64,
+}
+
+impl Default for MappoConfig {
+    fn default() -> Self {
+        MappoConfig {
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            huber_delta: 10.0,
+            entropy_coef: 0.01,
+            value_loss_coef: 1.0,
+            epochs: 10,
+            minibatches: 1,
+            max_grad_norm: 10.0,
+            data_chunk_length: 10,
+            adam: AdamConfig {
+                lr: 7e-4,
+                beta1: 0.9,
+                beta2: 0.98,
+                eps: 1e-3,
+            },
+            value_normalization: ValueNormalization::PopArt,
+            normalizer_beta: 0.99999,
+        }
+    }
+}
+
+impl MappoConfig {
+    /// Refuses values outside their domain, naming the field.
+    pub fn validate(&self, chunk_steps: usize) -> Result<(), String> {
+        let bad =
+            |field: &str, value: String, why: &str| Err(format!("mappo.{field} = {value}: {why}"));
+        let unit = |x: f32| (0.0..=1.0).contains(&x);
+        if !unit(self.gamma) {
+            return bad("gamma", self.gamma.to_string(), "must be in [0, 1]");
+        }
+        if !unit(self.gae_lambda) {
+            return bad(
+                "gae_lambda",
+                self.gae_lambda.to_string(),
+                "must be in [0, 1]",
+            );
+        }
+        if !(self.clip > 0.0 && self.clip.is_finite()) {
+            return bad("clip", self.clip.to_string(), "must be positive");
+        }
+        if !(self.huber_delta > 0.0 && self.huber_delta.is_finite()) {
+            return bad(
+                "huber_delta",
+                self.huber_delta.to_string(),
+                "must be positive",
+            );
+        }
+        if !(self.entropy_coef >= 0.0 && self.entropy_coef.is_finite()) {
+            return bad("entropy_coef", self.entropy_coef.to_string(), "must be ≥ 0");
+        }
+        if !(self.value_loss_coef >= 0.0 && self.value_loss_coef.is_finite()) {
+            return bad(
+                "value_loss_coef",
+                self.value_loss_coef.to_string(),
+                "must be ≥ 0",
+            );
+        }
+        if self.epochs == 0 {
+            return bad("epochs", "0".into(), "must be ≥ 1");
+        }
+        if self.minibatches == 0 {
+            return bad("minibatches", "0".into(), "must be ≥ 1");
+        }
+        if !(self.max_grad_norm > 0.0 && self.max_grad_norm.is_finite()) {
+            return bad(
+                "max_grad_norm",
+                self.max_grad_norm.to_string(),
+                "must be positive",
+            );
+        }
+        if self.data_chunk_length == 0 || !chunk_steps.is_multiple_of(self.data_chunk_length) {
+            return bad(
+                "data_chunk_length",
+                self.data_chunk_length.to_string(),
+                &format!("must divide the rollout chunk's {chunk_steps} steps"),
+            );
+        }
+        let a = &self.adam;
+        if !(a.lr > 0.0 && a.lr.is_finite()) {
+            return bad("adam.lr", a.lr.to_string(), "must be positive");
+        }
+        if !((0.0..1.0).contains(&a.beta1) && (0.0..1.0).contains(&a.beta2)) {
+            return bad(
+                "adam.beta1/beta2",
+                format!("{}/{}", a.beta1, a.beta2),
+                "must be in [0, 1)",
+            );
+        }
+        if !(a.eps > 0.0 && a.eps.is_finite()) {
+            return bad("adam.eps", a.eps.to_string(), "must be positive");
+        }
+        if !(self.normalizer_beta > 0.0 && self.normalizer_beta < 1.0) {
+            return bad(
+                "normalizer_beta",
+                self.normalizer_beta.to_string(),
+                "must be in (0, 1)",
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Why an update was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum UpdateError {
+    #[error("iteration {iteration}: {tensor} is not finite ({detail}); the update is refused")]
+    NotFinite {
+        iteration: u64,
+        tensor: &'static str,
+        detail: String,
+    },
+    #[error("network: {0}")]
+    Network(#[from] candle_core::Error),
+}
+
+/// What an update reports (means over its epochs and minibatches).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct UpdateStats {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    /// 1 − Var(G − V_old) / Var(G) over active samples, before the update.
+    pub explained_variance: f64,
+    /// Pre-clip gradient norms.
+    pub grad_norm_actor: f64,
+    pub grad_norm_critic: f64,
+    pub popart_mean: f64,
+    pub popart_std: f64,
+    /// Agent samples (active or not) in the batch.
+    pub samples: usize,
+}
+
+/// The learner's side of training: networks, optimizers, value normalizer.
+pub struct Mappo {
+    pub config: MappoConfig,
+    pub net: ActorCritic,
+    pub actor_adam: Adam,
+    pub critic_adam: Adam,
+    pub normalizer: ValueNormalizer,
+    actor_vars: Vec<Var>,
+    critic_vars: Vec<Var>,
+}
+
+/// Name prefixes of the two networks' parameters (`actors::policy`).
+const ACTOR_PREFIX: &str = "actor.";
+const CRITIC_PREFIX: &str = "critic.";
+/// Names of the critic's last layer, which PopArt rescales.
+const VALUE_HEAD: (&str, &str) = ("critic.head.weight", "critic.head.bias");
+
+impl Mappo {
+    pub fn new(config: MappoConfig, net: ActorCritic) -> candle_core::Result<Self> {
+        let part = |prefix: &str| -> Vec<Var> {
+            net.params
+                .names()
+                .iter()
+                .zip(net.params.vars())
+                .filter(|(n, _)| n.starts_with(prefix))
+                .map(|(_, v)| v.clone())
+                .collect()
+        };
+        let (actor_vars, critic_vars) = (part(ACTOR_PREFIX), part(CRITIC_PREFIX));
+        Ok(Mappo {
+            actor_adam: Adam::new(actor_vars.clone(), config.adam)?,
+            critic_adam: Adam::new(critic_vars.clone(), config.adam)?,
+            normalizer: ValueNormalizer::new(config.value_normalization, config.normalizer_beta),
+            actor_vars,
+            critic_vars,
+            config,
+            net,
+        })
+    }
+
+    /// One MAPPO update on a batch of chunks; `iteration` names it in errors.
+    pub fn update(
+        &mut self,
+        chunks: &[ChunkView<'_>],
+        rng: &mut Pcg64Mcg,
+        iteration: u64,
+    ) -> Result<UpdateStats, UpdateError> {
+        let batch = self.prepare(chunks, iteration)?;
+        let c = self.config.clone();
+        let mut stats = UpdateStats {
+            explained_variance: batch.explained_variance,
+            samples: batch.samples,
+            ..UpdateStats::default()
+        };
+        let (mean, std) = self.normalizer.stats();
+        stats.popart_mean = mean;
+        stats.popart_std = std;
+        let targets = self.normalizer.normalize(&batch.targets)?;
+        let old_values = self.normalizer.normalize(&batch.old_values)?;
+
+        let mut order: Vec<usize> = (0..batch.sequences).collect();
+        let per_minibatch = batch.sequences.div_ceil(c.minibatches);
+        let mut passes = 0usize;
+        for _ in 0..c.epochs {
+            if c.minibatches > 1 {
+                order.shuffle(rng);
+            }
+            for group in order.chunks(per_minibatch) {
+                let mb = batch.select(group, &targets, &old_values)?;
+                let pass = self.minibatch_step(&mb, iteration)?;
+                stats.policy_loss += pass.policy_loss;
+                stats.value_loss += pass.value_loss;
+                stats.entropy += pass.entropy;
+                stats.approx_kl += pass.approx_kl;
+                stats.clip_fraction += pass.clip_fraction;
+                stats.grad_norm_actor += pass.grad_norm_actor;
+                stats.grad_norm_critic += pass.grad_norm_critic;
+                passes += 1;
+            }
+        }
+        let n = passes as f64;
+        stats.policy_loss /= n;
+        stats.value_loss /= n;
+        stats.entropy /= n;
+        stats.approx_kl /= n;
+        stats.clip_fraction /= n;
+        stats.grad_norm_actor /= n;
+        stats.grad_norm_critic /= n;
+        Ok(stats)
+    }
+
+    /// Steps 1–3: advantages, normalizer update, sequences with their start states.
+    fn prepare(&mut self, chunks: &[ChunkView<'_>], iteration: u64) -> Result<Batch, UpdateError> {
+        let c = &self.config;
+        let device = self.net.device.clone();
+        let d = chunks[0].header.dims;
+        let (steps, rows) = (d.steps as usize, (d.envs * d.slots) as usize);
+        let (w, sw, hidden) = (
+            d.obs_width as usize,
+            d.shared_width as usize,
+            d.hidden as usize,
+        );
+        let len = c.data_chunk_length;
+        let per_chunk = steps / len;
+        let sequences = chunks.len() * per_chunk * rows;
+
+        for (tensor, ok) in [
+            ("observations", chunks.iter().all(|k| finite(k.obs))),
+            (
+                "shared observations",
+                chunks.iter().all(|k| finite(k.shared_obs)),
+            ),
+            ("rewards", chunks.iter().all(|k| finite(k.rewards))),
+            ("stored values", chunks.iter().all(|k| finite(k.values))),
+        ] {
+            if !ok {
+                return Err(not_finite(iteration, tensor, "in a rollout chunk"));
+            }
+        }
+
+        let mut advantages = Vec::with_capacity(chunks.len());
+        let mut targets = Vec::with_capacity(chunks.len());
+        for k in chunks {
+            let (mut a, mut g) = (vec![0.0; steps * rows], vec![0.0; steps * rows]);
+            gae::advantages(
+                k.rewards,
+                k.values,
+                k.dones,
+                d.slots as usize,
+                c.gamma,
+                c.gae_lambda,
+                &mut a,
+                &mut g,
+            );
+            advantages.push(a);
+            targets.push(g);
+        }
+        // Episode masks: 0 where an episode starts at step t (its environment was done at t − 1).
+        let masks: Vec<Vec<f32>> = chunks
+            .iter()
+            .map(|k| {
+                (0..steps * rows)
+                    .map(|i| {
+                        let (t, row) = (i / rows, i % rows);
+                        let env = row / d.slots as usize;
+                        let starts = t > 0 && k.dones[(t - 1) * d.envs as usize + env] != 0;
+                        if starts { 0.0 } else { 1.0 }
+                    })
+                    .collect()
+            })
+            .collect();
+        let active: Vec<&[u8]> = chunks.iter().map(|k| &k.active[..steps * rows]).collect();
+
+        // Explained variance and the normalizer update, over active samples.
+        let mut active_targets = Vec::new();
+        let mut active_residuals = Vec::new();
+        for (k, chunk) in chunks.iter().enumerate() {
+            for i in 0..steps * rows {
+                if active[k][i] != 0 {
+                    active_targets.push(targets[k][i]);
+                    active_residuals.push(targets[k][i] - chunk.values[i]);
+                }
+            }
+        }
+        let explained_variance = 1.0 - variance(&active_residuals) / variance(&active_targets);
+        let (head_w, head_b) = (
+            self.net
+                .params
+                .var(VALUE_HEAD.0)
+                .expect("the critic has a head"),
+            self.net
+                .params
+                .var(VALUE_HEAD.1)
+                .expect("the critic has a head"),
+        );
+        self.normalizer.update(&active_targets, (head_w, head_b))?;
+
+        // Advantages normalized over active samples only.
+        let active_adv: Vec<f32> = advantages
+            .iter()
+            .zip(&active)
+            .flat_map(|(a, m)| {
+                a.iter()
+                    .zip(m.iter())
+                    .filter(|(_, m)| **m != 0)
+                    .map(|(a, _)| *a)
+            })
+            .collect();
+        let (adv_mean, adv_std) = (mean(&active_adv), variance(&active_adv).sqrt());
+        for a in advantages.iter_mut().flatten() {
+            *a = ((*a as f64 - adv_mean) / (adv_std + 1e-5)) as f32;
+        }
+
+        // Start states of every sequence: the stored one at step 0, recomputed at kL.
+        let mut actor_h0 = Vec::with_capacity(sequences * hidden);
+        let mut critic_h0 = Vec::with_capacity(sequences * hidden);
+        for (k, chunk) in chunks.iter().enumerate() {
+            let mask = Tensor::from_slice(&masks[k], (steps * rows, 1), &device)?;
+            for (net, input, width, stored, out) in [
+                (
+                    &self.net.actor,
+                    chunk.obs,
+                    w,
+                    chunk.actor_hidden,
+                    &mut actor_h0,
+                ),
+                (
+                    &self.net.critic,
+                    chunk.shared_obs,
+                    sw,
+                    chunk.critic_hidden,
+                    &mut critic_h0,
+                ),
+            ] {
+                out.extend_from_slice(stored);
+                if per_chunk > 1 {
+                    let x = Tensor::from_slice(
+                        &input[..steps * rows * width],
+                        (steps * rows, width),
+                        &device,
+                    )?;
+                    let h = Tensor::from_slice(stored, (rows, hidden), &device)?;
+                    let (_, states) = net.sequence(&x, &h, &mask, steps)?;
+                    for s in 1..per_chunk {
+                        let after = states.narrow(0, (s * len - 1) * rows, rows)?;
+                        out.extend(after.flatten_all()?.to_vec1::<f32>()?);
+                    }
+                }
+            }
+        }
+
+        // Time-major (L, sequences) layouts, sequences ordered (chunk, k, row).
+        let layout = SequenceLayout {
+            len,
+            per_chunk,
+            rows,
+        };
+        let owned = |v: &[Vec<f32>]| -> Vec<f32> {
+            layout.time_major(&v.iter().map(Vec::as_slice).collect::<Vec<_>>(), 1)
+        };
+        let n = len * sequences;
+        let column = |v: Vec<f32>| Tensor::from_vec(v, (n, 1), &device);
+        let obs = layout.time_major(&chunks.iter().map(|k| k.obs).collect::<Vec<_>>(), w);
+        let shared =
+            layout.time_major(&chunks.iter().map(|k| k.shared_obs).collect::<Vec<_>>(), sw);
+        let actions: Vec<Vec<f32>> = chunks
+            .iter()
+            .map(|k| k.actions.iter().map(|&a| a as f32).collect())
+            .collect();
+        let active_f: Vec<Vec<f32>> = active
+            .iter()
+            .map(|m| m.iter().map(|&x| x as f32).collect())
+            .collect();
+        let active_f = owned(&active_f);
+        let active_count = active_f.iter().sum::<f32>().max(1.0);
+        Ok(Batch {
+            device: device.clone(),
+            steps: len,
+            sequences,
+            samples: n,
+            explained_variance,
+            obs: Tensor::from_vec(obs, (n, w), &device)?,
+            shared_obs: Tensor::from_vec(shared, (n, sw), &device)?,
+            actions: column(owned(&actions))?.to_dtype(DType::U32)?,
+            old_log_probs: column(
+                layout.time_major(&chunks.iter().map(|k| k.log_probs).collect::<Vec<_>>(), 1),
+            )?,
+            old_values: column(
+                layout.time_major(&chunks.iter().map(|k| k.values).collect::<Vec<_>>(), 1),
+            )?,
+            targets: column(owned(&targets))?,
+            advantages: column(owned(&advantages))?,
+            masks: column(owned(&masks))?,
+            active: column(active_f)?,
+            active_count,
+            actor_h0: Tensor::from_vec(actor_h0, (sequences, hidden), &device)?,
+            critic_h0: Tensor::from_vec(critic_h0, (sequences, hidden), &device)?,
+        })
+    }
+
+    /// Steps 4–5 on one minibatch.
+    fn minibatch_step(&mut self, mb: &Minibatch, iteration: u64) -> Result<Pass, UpdateError> {
+        let c = &self.config;
+        let (eps, active, n) = (c.clip as f64, &mb.active, mb.active_count as f64);
+        let masked_mean =
+            |x: &Tensor| -> candle_core::Result<Tensor> { (x * active)?.sum_all()? / n };
+
+        let (logits, _) = self
+            .net
+            .actor
+            .sequence(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
+        let log_probs = log_softmax(&logits)?;
+        let new_log_prob = log_probs.gather(&mb.actions, D::Minus1)?;
+        let entropy = (log_probs.exp()? * &log_probs)?
+            .sum_keepdim(D::Minus1)?
+            .neg()?;
+        let log_ratio = (&new_log_prob - &mb.old_log_probs)?;
+        let ratio = log_ratio.exp()?;
+        let surrogate = (&ratio * &mb.advantages)?;
+        let clipped = (ratio.clamp(1.0 - eps, 1.0 + eps)? * &mb.advantages)?;
+        let policy_loss = masked_mean(&surrogate.minimum(&clipped)?)?.neg()?;
+        let entropy_mean = masked_mean(&entropy)?;
+
+        let (values, _) =
+            self.net
+                .critic
+                .sequence(&mb.shared_obs, &mb.critic_h0, &mb.masks, mb.steps)?;
+        let values_clipped = (&mb.old_values + (&values - &mb.old_values)?.clamp(-eps, eps)?)?;
+        let delta = c.huber_delta as f64;
+        let value_loss = masked_mean(
+            &huber(&(&mb.targets - &values)?, delta)?
+                .maximum(&huber(&(&mb.targets - &values_clipped)?, delta)?)?,
+        )?;
+
+        let loss = ((&policy_loss - (&entropy_mean * c.entropy_coef as f64)?)?
+            + (&value_loss * c.value_loss_coef as f64)?)?;
+        let scalar = |t: &Tensor| t.to_scalar::<f32>().map(|x| x as f64);
+        let (pl, vl, ent) = (
+            scalar(&policy_loss)?,
+            scalar(&value_loss)?,
+            scalar(&entropy_mean)?,
+        );
+        for (tensor, x) in [("policy loss", pl), ("value loss", vl), ("entropy", ent)] {
+            if !x.is_finite() {
+                return Err(not_finite(iteration, tensor, &x.to_string()));
+            }
+        }
+        let grads = loss.backward()?;
+        let norm_actor = gradient_norm(&grads, &self.actor_vars)?;
+        let norm_critic = gradient_norm(&grads, &self.critic_vars)?;
+        for (tensor, x) in [
+            ("actor gradient", norm_actor),
+            ("critic gradient", norm_critic),
+        ] {
+            if !x.is_finite() {
+                return Err(not_finite(iteration, tensor, &format!("norm {x}")));
+            }
+        }
+        self.actor_adam
+            .step(&grads, clip_factor(norm_actor, c.max_grad_norm))?;
+        self.critic_adam
+            .step(&grads, clip_factor(norm_critic, c.max_grad_norm))?;
+
+        // Diagnostics: the k3 estimator of KL(π_old ‖ π) (Schulman 2020), the clipped share.
+        let approx_kl = masked_mean(&((&ratio - 1.0)? - &log_ratio)?)?;
+        let outside = ((&ratio - 1.0)?.abs()?.gt(eps)?.to_dtype(DType::F32))?;
+        Ok(Pass {
+            policy_loss: pl,
+            value_loss: vl,
+            entropy: ent,
+            approx_kl: scalar(&approx_kl)?,
+            clip_fraction: scalar(&masked_mean(&outside)?)?,
+            grad_norm_actor: norm_actor,
+            grad_norm_critic: norm_critic,
+        })
+    }
+
+    /// The weights message's normalizer section.
+    pub fn normalizer_section(&self) -> [f32; actors::policy::ValueScale::FLOATS] {
+        self.normalizer.scale().to_normalizer()
+    }
+}
+
+/// Huber loss of width δ, elementwise: ½x² for |x| ≤ δ, δ(|x| − ½δ) beyond.
+fn huber(x: &Tensor, delta: f64) -> candle_core::Result<Tensor> {
+    let abs = x.abs()?;
+    let inner = abs.clamp(0.0, delta)?;
+    // ½ min(|x|, δ)² + δ (|x| − min(|x|, δ))
+    (inner.sqr()? * 0.5)? + ((abs - &inner)? * delta)?
+}
+
+/// How chunks of T steps and `rows` agent rows become sequences of `len` steps.
+#[derive(Clone, Copy)]
+struct SequenceLayout {
+    len: usize,
+    /// T / len.
+    per_chunk: usize,
+    rows: usize,
+}
+
+impl SequenceLayout {
+    /// Rows of `width` values from step-major chunk sections ((T or more) · rows · width each)
+    /// to one (len · sequences, width) array: row t · sequences + s is step t of sequence s,
+    /// sequences numbered (chunk, k, row) for the k-th `len` steps of a chunk.
+    fn time_major(&self, sources: &[&[f32]], width: usize) -> Vec<f32> {
+        let span = self.rows * width;
+        let mut out = Vec::with_capacity(self.len * sources.len() * self.per_chunk * span);
+        for t in 0..self.len {
+            for src in sources {
+                for k in 0..self.per_chunk {
+                    let at = (k * self.len + t) * span;
+                    out.extend_from_slice(&src[at..at + span]);
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The whole batch, time-major.
+struct Batch {
+    device: Device,
+    steps: usize,
+    sequences: usize,
+    samples: usize,
+    explained_variance: f64,
+    obs: Tensor,
+    shared_obs: Tensor,
+    actions: Tensor,
+    old_log_probs: Tensor,
+    /// Un-normalized, as the actors stored them.
+    old_values: Tensor,
+    /// Un-normalized value targets.
+    targets: Tensor,
+    advantages: Tensor,
+    masks: Tensor,
+    active: Tensor,
+    active_count: f32,
+    actor_h0: Tensor,
+    critic_h0: Tensor,
+}
+
+/// A group of sequences, with normalized targets and old values.
+struct Minibatch {
+    steps: usize,
+    obs: Tensor,
+    shared_obs: Tensor,
+    actions: Tensor,
+    old_log_probs: Tensor,
+    old_values: Tensor,
+    targets: Tensor,
+    advantages: Tensor,
+    masks: Tensor,
+    active: Tensor,
+    active_count: f32,
+    actor_h0: Tensor,
+    critic_h0: Tensor,
+}
+
+impl Batch {
+    /// The sequences `group` (all of them: no copy), with the normalized columns.
+    fn select(
+        &self,
+        group: &[usize],
+        targets: &Tensor,
+        old_values: &Tensor,
+    ) -> candle_core::Result<Minibatch> {
+        if group.len() == self.sequences {
+            return Ok(Minibatch {
+                steps: self.steps,
+                obs: self.obs.clone(),
+                shared_obs: self.shared_obs.clone(),
+                actions: self.actions.clone(),
+                old_log_probs: self.old_log_probs.clone(),
+                old_values: old_values.clone(),
+                targets: targets.clone(),
+                advantages: self.advantages.clone(),
+                masks: self.masks.clone(),
+                active: self.active.clone(),
+                active_count: self.active_count,
+                actor_h0: self.actor_h0.clone(),
+                critic_h0: self.critic_h0.clone(),
+            });
+        }
+        let rows: Vec<u32> = (0..self.steps)
+            .flat_map(|t| group.iter().map(move |&s| (t * self.sequences + s) as u32))
+            .collect();
+        let rows = Tensor::from_vec(rows, group.len() * self.steps, &self.device)?;
+        let seqs = Tensor::from_vec(
+            group.iter().map(|&s| s as u32).collect::<Vec<_>>(),
+            group.len(),
+            &self.device,
+        )?;
+        let pick = |t: &Tensor| t.index_select(&rows, 0);
+        let active = pick(&self.active)?;
+        let active_count = active.sum_all()?.to_scalar::<f32>()?.max(1.0);
+        Ok(Minibatch {
+            steps: self.steps,
+            obs: pick(&self.obs)?,
+            shared_obs: pick(&self.shared_obs)?,
+            actions: pick(&self.actions)?,
+            old_log_probs: pick(&self.old_log_probs)?,
+            old_values: pick(old_values)?,
+            targets: pick(targets)?,
+            advantages: pick(&self.advantages)?,
+            masks: pick(&self.masks)?,
+            active,
+            active_count,
+            actor_h0: self.actor_h0.index_select(&seqs, 0)?,
+            critic_h0: self.critic_h0.index_select(&seqs, 0)?,
+        })
+    }
+}
+
+/// One minibatch's figures.
+struct Pass {
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    approx_kl: f64,
+    clip_fraction: f64,
+    grad_norm_actor: f64,
+    grad_norm_critic: f64,
+}
+
+fn finite(xs: &[f32]) -> bool {
+    xs.iter().all(|x| x.is_finite())
+}
+
+fn not_finite(iteration: u64, tensor: &'static str, detail: &str) -> UpdateError {
+    UpdateError::NotFinite {
+        iteration,
+        tensor,
+        detail: detail.to_string(),
+    }
+}
+
+fn mean(xs: &[f32]) -> f64 {
+    xs.iter().map(|&x| x as f64).sum::<f64>() / xs.len().max(1) as f64
+}
+
+/// Population variance.
+fn variance(xs: &[f32]) -> f64 {
+    let m = mean(xs);
+    xs.iter().map(|&x| (x as f64 - m).powi(2)).sum::<f64>() / xs.len().max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use actors::rollout::{Collector, CollectorSettings};
+    use rand::SeedableRng;
+    use shm_schema::rollout_chunk::{ChunkHeader, ChunkLayout, carve, validate};
+    use sim::SimConfig;
+
+    /// Rollout chunks collected in-process into aligned buffers, as an actor would write them.
+    struct Chunks {
+        buffers: Vec<Vec<u64>>,
+        headers: Vec<ChunkHeader>,
+        bytes: usize,
+    }
+
+    impl Chunks {
+        fn collect(collector: &mut Collector, count: usize) -> Self {
+            let dims = collector.dims();
+            let bytes = ChunkLayout::of(&dims).unwrap().bytes;
+            let mut out = Chunks {
+                buffers: Vec::new(),
+                headers: Vec::new(),
+                bytes,
+            };
+            for sequence in 0..count {
+                let mut buffer = vec![0u64; bytes / 8 + 16];
+                let skip = Self::skip(&buffer);
+                let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
+                let episodes = collector
+                    .fill(&mut carve(&mut all[skip..skip + bytes], &dims).unwrap())
+                    .unwrap();
+                out.headers.push(ChunkHeader {
+                    schema_version: shm_schema::SCHEMA_VERSION,
+                    sequence: sequence as u64,
+                    episodes: episodes as u32,
+                    dims,
+                    ..ChunkHeader::default()
+                });
+                out.buffers.push(buffer);
+            }
+            out
+        }
+
+        fn skip(buffer: &[u64]) -> usize {
+            let all: &[u8] = bytemuck::cast_slice(buffer);
+            all.as_ptr().align_offset(shm_schema::ALIGNMENT)
+        }
+
+        fn views(&self) -> Vec<ChunkView<'_>> {
+            self.buffers
+                .iter()
+                .zip(&self.headers)
+                .map(|(b, h)| {
+                    let skip = Self::skip(b);
+                    let all: &[u8] = bytemuck::cast_slice(b);
+                    validate(h, &all[skip..skip + self.bytes], &h.dims).unwrap()
+                })
+                .collect()
+        }
+    }
+
+    fn setup(steps: usize) -> (Mappo, Collector) {
+        let mut config = SimConfig {
+            agents: 3,
+            ..SimConfig::default()
+        };
+        config.lidar.rays = 8;
+        config.scenario.episode_length = 15;
+        let settings = CollectorSettings {
+            config,
+            envs: 3,
+            steps,
+            max_episodes: 6,
+            seed: 4,
+            sim_threads: 1,
+        };
+        let collector = Collector::new(&settings, 9).unwrap();
+        let params = sim::WorldParams::new(settings.config.clone()).unwrap();
+        let net = ActorCritic::for_scenario(&params, 9).unwrap();
+        let mappo = Mappo::new(
+            MappoConfig {
+                epochs: 2,
+                ..MappoConfig::default()
+            },
+            net,
+        )
+        .unwrap();
+        (mappo, collector)
+    }
+
+    fn flat(params: &actors::policy::ParamSet) -> Vec<f32> {
+        let mut out = vec![0.0; params.len()];
+        params.write_flat(&mut out).unwrap();
+        out
+    }
+
+    #[test]
+    fn recomputed_sequence_start_states_are_the_behaviour_policys() {
+        // Chunk A's state after its last step is what chunk B stores as its start state: the
+        // learner's recomputation over A (with A's masks) must arrive at it.
+        let (mappo, mut collector) = setup(20);
+        let chunks = Chunks::collect(&mut collector, 2);
+        let views = chunks.views();
+        let (a, b) = (&views[0], &views[1]);
+        let d = a.header.dims;
+        let (steps, rows) = (d.steps as usize, (d.envs * d.slots) as usize);
+        let masks: Vec<f32> = (0..steps * rows)
+            .map(|i| {
+                let (t, env) = (i / rows, (i % rows) / d.slots as usize);
+                if t > 0 && a.dones[(t - 1) * d.envs as usize + env] != 0 {
+                    0.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let dev = &mappo.net.device;
+        let x = Tensor::from_slice(
+            &a.obs[..steps * rows * d.obs_width as usize],
+            (steps * rows, d.obs_width as usize),
+            dev,
+        )
+        .unwrap();
+        let h0 = Tensor::from_slice(a.actor_hidden, (rows, 64), dev).unwrap();
+        let m = Tensor::from_slice(&masks, (steps * rows, 1), dev).unwrap();
+        let (_, states) = mappo.net.actor.sequence(&x, &h0, &m, steps).unwrap();
+        let last = states
+            .narrow(0, (steps - 1) * rows, rows)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // B stores the state masked for episodes that start at its first step.
+        for (row, (got, stored)) in last.chunks(64).zip(b.actor_hidden.chunks(64)).enumerate() {
+            let env = row / d.slots as usize;
+            let starts = a.dones[(steps - 1) * d.envs as usize + env] != 0;
+            for (g, s) in got.iter().zip(stored) {
+                let expected = if starts { 0.0 } else { *g };
+                assert!((expected - s).abs() < 1e-5, "row {row}: {expected} vs {s}");
+            }
+        }
+    }
+
+    #[test]
+    fn an_update_trains_every_parameter_and_keeps_popart_outputs() {
+        let (mut mappo, mut collector) = setup(20);
+        let chunks = Chunks::collect(&mut collector, 2);
+        let before = flat(&mappo.net.params);
+        let stats = mappo
+            .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 1)
+            .unwrap();
+        let after = flat(&mappo.net.params);
+        // Every tensor moved (a fused op without backward would leave its inputs' layers still).
+        let mut at = 0;
+        for (name, var) in mappo.net.params.names().iter().zip(mappo.net.params.vars()) {
+            let n = var.elem_count();
+            assert!(
+                before[at..at + n] != after[at..at + n],
+                "{name} did not change"
+            );
+            at += n;
+        }
+        assert!(stats.policy_loss.is_finite() && stats.value_loss.is_finite());
+        assert!(
+            stats.entropy > 1.0,
+            "a fresh policy is near uniform: {}",
+            stats.entropy
+        );
+        assert!(stats.popart_std > 0.0);
+        assert_eq!(mappo.actor_adam.steps(), 2);
+    }
+
+    #[test]
+    fn minibatches_and_one_batch_see_the_same_samples() {
+        let (mut one, mut collector) = setup(20);
+        let chunks = Chunks::collect(&mut collector, 1);
+        let (mut split, _) = setup(20);
+        split.config.minibatches = 3;
+        let a = one
+            .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 1)
+            .unwrap();
+        let b = split
+            .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 1)
+            .unwrap();
+        assert_eq!(a.samples, b.samples);
+        assert_eq!(split.actor_adam.steps(), 6);
+        // Before any step the first minibatch's ratio is 1: no clipping, a tiny KL.
+        assert!(a.approx_kl.abs() < 0.05 && b.approx_kl.abs() < 0.05);
+    }
+
+    #[test]
+    fn a_non_finite_observation_refuses_the_update_and_names_it() {
+        let (mut mappo, mut collector) = setup(10);
+        let mut chunks = Chunks::collect(&mut collector, 1);
+        let skip = Chunks::skip(&chunks.buffers[0]);
+        let layout = ChunkLayout::of(&chunks.headers[0].dims).unwrap();
+        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut chunks.buffers[0]);
+        let at = skip + layout.obs.offset + 4 * 5;
+        all[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        let before = flat(&mappo.net.params);
+        let err = mappo
+            .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 42)
+            .unwrap_err();
+        let text = err.to_string();
+        assert!(
+            text.contains("iteration 42") && text.contains("observations"),
+            "{text}"
+        );
+        assert_eq!(before, flat(&mappo.net.params), "nothing was applied");
+    }
+}

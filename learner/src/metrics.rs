@@ -1,0 +1,133 @@
+//! Training metrics: one JSON object per iteration in `RUN_DIR/metrics.jsonl`, with the fixed
+//! names documented in `docs/METRICS.md`.
+
+use serde::{Deserialize, Serialize};
+use std::io::{BufRead, Write};
+use std::path::Path;
+
+use shm_schema::rollout_chunk::EpisodeRecord;
+
+/// Means over the episodes that finished in one iteration (all `None` when none did).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    pub episodes: u64,
+    pub episode_return: Option<f64>,
+    pub return_form: Option<f64>,
+    pub return_navi: Option<f64>,
+    pub return_avoid: Option<f64>,
+    pub formation_error_mean: Option<f64>,
+    pub formation_error_second_half: Option<f64>,
+    pub formation_error_final: Option<f64>,
+    pub collisions_per_episode: Option<f64>,
+    pub collision_free_rate: Option<f64>,
+    pub arrival_rate: Option<f64>,
+    pub progress_mps: Option<f64>,
+    pub episode_length: Option<f64>,
+}
+
+impl EpisodeMetrics {
+    pub fn of(records: &[EpisodeRecord]) -> Self {
+        let n = records.len();
+        let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| {
+            (n > 0).then(|| records.iter().map(f).sum::<f64>() / n as f64)
+        };
+        EpisodeMetrics {
+            episodes: n as u64,
+            episode_return: mean(&|r| r.return_total),
+            return_form: mean(&|r| r.return_form),
+            return_navi: mean(&|r| r.return_navi),
+            return_avoid: mean(&|r| r.return_avoid),
+            formation_error_mean: mean(&|r| r.mean_formation_error_normalized),
+            formation_error_second_half: mean(&|r| r.second_half_formation_error_normalized),
+            formation_error_final: mean(&|r| r.final_formation_error_normalized),
+            collisions_per_episode: mean(&|r| r.collisions as f64),
+            collision_free_rate: mean(&|r| (r.collisions == 0) as u8 as f64),
+            arrival_rate: mean(&|r| r.arrived as f64),
+            progress_mps: mean(&|r| r.mean_progress_mps),
+            episode_length: mean(&|r| r.length as f64),
+        }
+    }
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct IterationMetrics {
+    pub iteration: u64,
+    pub env_steps: u64,
+    pub agent_steps: u64,
+    pub wall_s: f64,
+    /// Env steps per second over this iteration (collection and update).
+    pub sps: f64,
+    pub level: usize,
+    pub policy_version: u64,
+    #[serde(flatten)]
+    pub episodes: EpisodeMetrics,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub explained_variance: f64,
+    pub grad_norm_actor: f64,
+    pub grad_norm_critic: f64,
+    pub popart_mean: f64,
+    pub popart_std: f64,
+    /// Newest policy version minus the oldest version in the batch.
+    pub policy_lag: u64,
+    /// Chunks dropped for staleness, and refused by validation, over the run so far.
+    pub chunks_dropped: u64,
+    pub chunks_rejected: u64,
+    /// Seconds of this iteration spent waiting for chunks, and in the update.
+    pub collect_s: f64,
+    pub update_s: f64,
+}
+
+/// Appends lines to a run's metrics file.
+pub struct MetricsWriter {
+    file: std::io::BufWriter<std::fs::File>,
+}
+
+impl MetricsWriter {
+    /// Opens `path` for appending, first dropping every line after iteration `keep_through`
+    /// (those of an interrupted run past its last checkpoint, which the resumed run redoes).
+    pub fn open(path: &Path, keep_through: u64) -> anyhow::Result<Self> {
+        let kept: Vec<String> = match std::fs::File::open(path) {
+            Ok(f) => std::io::BufReader::new(f)
+                .lines()
+                .map_while(Result::ok)
+                .filter(|line| {
+                    serde_json::from_str::<IterationMetrics>(line)
+                        .is_ok_and(|m| m.iteration <= keep_through)
+                })
+                .collect(),
+            Err(_) => Vec::new(),
+        };
+        let mut file = std::io::BufWriter::new(std::fs::File::create(path)?);
+        for line in kept {
+            writeln!(file, "{line}")?;
+        }
+        file.flush()?;
+        Ok(MetricsWriter { file })
+    }
+
+    pub fn write(&mut self, m: &IterationMetrics) -> anyhow::Result<()> {
+        serde_json::to_writer(&mut self.file, m)?;
+        self.file.write_all(b"\n")?;
+        self.file.flush()?;
+        Ok(())
+    }
+}
+
+/// Every line of a metrics file, in order.
+pub fn read(path: &Path) -> anyhow::Result<Vec<IterationMetrics>> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(k, l)| {
+            serde_json::from_str(l)
+                .map_err(|e| anyhow::anyhow!("{} line {}: {e}", path.display(), k + 1))
+        })
+        .collect()
+}

@@ -1,0 +1,339 @@
+//! `relform train`, `eval`, `render` and `plot` end to end: a seeded run that must learn, a run
+//! killed with SIGKILL and resumed, and the errors a user can provoke.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn relform() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_relform-under-test"))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relform-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A small scenario: 3 agents in a triangle of side 2 m, 8 lidar rays, 100-step episodes.
+const TINY_SCENARIO: &str = r#"
+agents = 3
+[lidar]
+rays = 8
+[formation]
+side = 2.0
+[scenario]
+episode_length = 100
+"#;
+
+/// One actor of 16 environments, 50-step chunks, 4 epochs: 800 env steps an iteration.
+const TINY_TRAINING: &str = r#"
+[rollout]
+actors = 1
+envs_per_actor = 16
+chunk_steps = 50
+[mappo]
+epochs = 4
+"#;
+
+fn write_configs(dir: &Path) -> (PathBuf, PathBuf) {
+    let (scenario, training) = (dir.join("scenario.toml"), dir.join("training.toml"));
+    std::fs::write(&scenario, TINY_SCENARIO).unwrap();
+    std::fs::write(&training, TINY_TRAINING).unwrap();
+    (scenario, training)
+}
+
+fn metrics(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(
+        out.status.success(),
+        "stderr:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = xs.collect();
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+/// The learning smoke test: seeded and in sync mode, so the run is deterministic.
+#[test]
+fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
+    let dir = scratch("smoke");
+    let (scenario, training) = write_configs(&dir);
+    let run = dir.join("run");
+    ok(&relform()
+        .args([
+            "train",
+            "--no-progress",
+            "--seed",
+            "1",
+            "--total-env-steps",
+            "240k",
+            "--curriculum",
+            "0:1M",
+        ])
+        .arg("--config")
+        .arg(&scenario)
+        .arg("--train-config")
+        .arg(&training)
+        .arg("--run-dir")
+        .arg(&run)
+        .output()
+        .unwrap());
+
+    let lines = metrics(&run);
+    assert_eq!(lines.len(), 300, "240 k env steps of 800 per iteration");
+    let errors: Vec<f64> = lines
+        .iter()
+        .filter_map(|m| m["formation_error_mean"].as_f64())
+        .collect();
+    let (first, last) = (
+        mean(errors[..10].iter().copied()),
+        mean(errors[errors.len() - 10..].iter().copied()),
+    );
+    assert!(
+        last < 0.5 * first,
+        "E/G fell from {first:.3} only to {last:.3}"
+    );
+
+    let out = ok(&relform()
+        .args([
+            "eval",
+            "--episodes",
+            "4",
+            "--seed",
+            "7",
+            "--json",
+            "--checkpoint",
+        ])
+        .arg(&run)
+        .output()
+        .unwrap());
+    let summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(summary["episodes"], 4);
+    for key in [
+        "mean_formation_error_normalized",
+        "final_formation_error_normalized",
+        "collision_free_rate",
+        "arrival_rate",
+        "mean_progress_mps",
+    ] {
+        assert!(summary[key].is_number(), "{key} in {summary}");
+    }
+    assert!(summary["mean_formation_error_normalized"].as_f64().unwrap() < first);
+
+    let gif = dir.join("episode.gif");
+    ok(&relform()
+        .args(["render", "--checkpoint"])
+        .arg(&run)
+        .arg("--output")
+        .arg(&gif)
+        .output()
+        .unwrap());
+    assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+
+    let out = ok(&relform().arg("plot").arg(&run).output().unwrap());
+    assert_eq!(out.lines().count(), 5, "{out}");
+    for png in out.lines() {
+        assert!(std::fs::read(png).unwrap().starts_with(b"\x89PNG"), "{png}");
+    }
+}
+
+fn children(pid: u32) -> Vec<u32> {
+    std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children"))
+        .unwrap_or_default()
+        .split_whitespace()
+        .map(|p| p.parse().unwrap())
+        .collect()
+}
+
+fn alive(pid: u32) -> bool {
+    // A zombie (exited, not yet reaped) counts as gone; the state follows the name in parentheses.
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        stat.rsplit_once(')')
+            .is_some_and(|(_, rest)| !rest.trim_start().starts_with('Z'))
+    })
+}
+
+fn wait_for(what: &str, limit: Duration, mut ready: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !ready() {
+        assert!(start.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
+    let dir = scratch("resume");
+    let (scenario, training) = write_configs(&dir);
+    let run = dir.join("run");
+    let checkpoint = run.join("checkpoint.safetensors");
+    let mut learner = relform()
+        .args([
+            "train",
+            "--no-progress",
+            "--seed",
+            "2",
+            "--checkpoint-every",
+            "3",
+            "--curriculum",
+            "0:4k,1:1M",
+        ])
+        .args(["--total-env-steps", "1M"])
+        .arg("--config")
+        .arg(&scenario)
+        .arg("--train-config")
+        .arg(&training)
+        .arg("--run-dir")
+        .arg(&run)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = learner.id();
+    // Past the second checkpoint (iteration 6) and into the next interval.
+    wait_for("iteration 7", Duration::from_secs(240), || {
+        metrics(&run).len() >= 7
+    });
+    let actors = children(pid);
+    assert_eq!(actors.len(), 1, "one actor process");
+    learner.kill().unwrap(); // SIGKILL
+    learner.wait().unwrap();
+    wait_for(
+        "the orphaned actor to exit",
+        Duration::from_secs(10),
+        || !actors.iter().any(|&a| alive(a)),
+    );
+
+    let before = learner::checkpoint::Checkpoint::load(&checkpoint).expect("a whole checkpoint");
+    let done = before.state.iteration;
+    assert!(
+        done >= 6 && done.is_multiple_of(3),
+        "checkpointed at iteration {done}"
+    );
+    assert!(
+        metrics(&run).len() as u64 > done,
+        "the kill came between checkpoints"
+    );
+    assert_eq!(
+        before.state.curriculum.level, 1,
+        "the schedule moved to level 1 at 4 k steps"
+    );
+    assert!(!std::fs::read_dir(&run).unwrap().any(|e| {
+        e.unwrap()
+            .file_name()
+            .to_string_lossy()
+            .ends_with(".partial")
+    }));
+
+    let budget = before.state.env_steps + 3 * 800;
+    ok(&relform()
+        .args(["train", "--no-progress", "--resume"])
+        .arg(&run)
+        .args(["--total-env-steps", &budget.to_string()])
+        .output()
+        .unwrap());
+    let after = learner::checkpoint::Checkpoint::load(&checkpoint).unwrap();
+    assert_eq!(after.state.iteration, done + 3);
+    assert_eq!(after.state.env_steps, budget);
+    assert_eq!(
+        after.state.agent_steps,
+        before.state.agent_steps + 3 * 800 * 3
+    );
+    // 4 epochs × 1 minibatch per iteration, for each network's optimizer.
+    assert_eq!(
+        after.state.adam_steps_actor,
+        before.state.adam_steps_actor + 3 * 4
+    );
+    assert_eq!(
+        after.state.adam_steps_critic,
+        before.state.adam_steps_critic + 3 * 4
+    );
+    assert_eq!(after.state.curriculum.level, 1);
+    assert_eq!(
+        after.state.curriculum.steps_per_level[1],
+        before.state.curriculum.steps_per_level[1] + 3 * 800
+    );
+    assert!(
+        after.state.normalizer.debias > before.state.normalizer.debias,
+        "PopArt went on"
+    );
+    // The metrics redo the lost iterations: one line per iteration, in order, without gaps.
+    let lines = metrics(&run);
+    let iterations: Vec<u64> = lines
+        .iter()
+        .map(|m| m["iteration"].as_u64().unwrap())
+        .collect();
+    assert_eq!(iterations, (1..=done + 3).collect::<Vec<_>>());
+}
+
+#[test]
+fn bad_training_input_is_refused_by_name() {
+    let dir = scratch("bad");
+    let (scenario, _) = write_configs(&dir);
+    let training = dir.join("typo.toml");
+    std::fs::write(&training, "[mappo]\nepoch = 3\n").unwrap();
+    let out = relform()
+        .args(["train", "--no-progress"])
+        .arg("--train-config")
+        .arg(&training)
+        .arg("--run-dir")
+        .arg(dir.join("run"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("epoch"), "{err}");
+
+    std::fs::write(&training, "[mappo]\ndata_chunk_length = 7\n").unwrap();
+    let out = relform()
+        .args(["train", "--no-progress"])
+        .arg("--train-config")
+        .arg(&training)
+        .arg("--run-dir")
+        .arg(dir.join("run"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("data_chunk_length = 7"),
+        "{err}"
+    );
+
+    let out = relform()
+        .args(["train", "--resume"])
+        .arg(dir.join("nothing"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("reading checkpoint"),
+        "{err}"
+    );
+
+    // The shipped 4-agent model cannot drive the 3-agent scenario: the tensor is named.
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mpe-4-square.safetensors");
+    let out = relform()
+        .args(["eval", "--episodes", "1", "--checkpoint"])
+        .arg(&model)
+        .arg("--config")
+        .arg(&scenario)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("actor.input_norm.weight"),
+        "{err}"
+    );
+}
