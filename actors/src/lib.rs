@@ -5,6 +5,7 @@
 
 pub mod actor;
 mod error;
+mod layer_norm;
 pub mod policy;
 mod random;
 pub mod rollout;

@@ -12,8 +12,8 @@
 //! Parameters live in one ordered [`ParamSet`]: the flat f32 blob of a weights message is the
 //! concatenation of every parameter, row-major, in the order they are listed by
 //! [`ParamSet::names`] (actor first, then critic; within a network the layers in forward order,
-//! weight before bias). Layers use the `LayerNorm` composed from tensor ops, which carries
-//! gradients (candle-nn's fused one does not).
+//! weight before bias). LayerNorm is relform's fused op with a backward (`layer_norm`; candle-nn's
+//! fused one has none, its composed one is slow).
 
 use candle_core::{D, DType, Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};
@@ -205,8 +205,13 @@ impl Linear {
         })
     }
 
+    /// x Wᵀ + 1 bᵀ. The bias enters through a rank-1 product rather than a broadcast add: its
+    /// gradient is then 1ᵀ·∂L/∂y, a matrix product, where candle would sum the broadcast over
+    /// the batch on a strided scalar path (a tenth of an update's time, measured with perf).
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)
+        let rows = x.dim(0)?;
+        let ones = Tensor::ones((rows, 1), x.dtype(), x.device())?;
+        x.matmul(&self.weight.t()?)? + ones.matmul(&self.bias.unsqueeze(0)?)?
     }
 }
 
@@ -229,7 +234,7 @@ impl LayerNorm {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.gain, &self.bias, LAYER_NORM_EPS)
+        crate::layer_norm::layer_norm(x, &self.gain, &self.bias, LAYER_NORM_EPS)
     }
 }
 

@@ -1,0 +1,242 @@
+//! LayerNorm over the last dimension (Ba et al. 2016) as one fused op with its own backward.
+//!
+//! y = (x − μ) / √(σ² + ε) ⊙ g + b, with μ and σ² the mean and (population) variance of each
+//! row. candle-nn's fused LayerNorm has no backward, and the one composed of tensor ops
+//! (`layer_norm_slow`) costs about ten full passes over the tensor forward and twenty backward,
+//! plus reductions over the batch for g and b that candle does on a strided, scalar path. Here
+//! each direction is one pass per row. With x̂ = (x − μ)·r, r = 1/√(σ² + ε) and u = ∂L/∂y ⊙ g:
+//! ∂L/∂x = r · (u − mean(u) − x̂ · mean(u ⊙ x̂)), ∂L/∂g = Σ_rows ∂L/∂y ⊙ x̂, ∂L/∂b = Σ_rows ∂L/∂y.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+
+/// LayerNorm of `x` (…, D) with gain and bias (D).
+pub fn layer_norm(
+    x: &Tensor,
+    gain: &Tensor,
+    bias: &Tensor,
+    eps: f32,
+) -> candle_core::Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&gain.contiguous()?, &bias.contiguous()?, Forward { eps })
+}
+
+struct Forward {
+    eps: f32,
+}
+
+struct Backward {
+    eps: f32,
+}
+
+/// The contiguous f32 elements a layout covers.
+fn elements<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(all) = storage else {
+        candle_core::bail!("layer norm: {what} must be f32");
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("layer norm: {what} must be contiguous");
+    };
+    Ok(&all[start..end])
+}
+
+/// Mean and reciprocal standard deviation of a row.
+fn moments(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// The width D of the last dimension, checked against the gain's and bias's.
+fn width(x: &Layout, others: [(&Layout, &str); 2]) -> candle_core::Result<usize> {
+    let d = *x.dims().last().unwrap_or(&0);
+    for (layout, what) in others {
+        if layout.shape().elem_count() != d {
+            candle_core::bail!(
+                "layer norm: {what} has {} elements, rows have {d}",
+                layout.shape().elem_count()
+            );
+        }
+    }
+    if d == 0 {
+        candle_core::bail!("layer norm of an empty last dimension");
+    }
+    Ok(d)
+}
+
+impl CustomOp3 for Forward {
+    fn name(&self) -> &'static str {
+        "relform-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = width(l1, [(l2, "gain"), (l3, "bias")])?;
+        let (x, g, b) = (
+            elements(s1, l1, "input")?,
+            elements(s2, l2, "gain")?,
+            elements(s3, l3, "bias")?,
+        );
+        let mut y = vec![0f32; x.len()];
+        for (row, out) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+            let (mean, r) = moments(row, self.eps);
+            for k in 0..d {
+                out[k] = (row[k] - mean) * r * g[k] + b[k];
+            }
+        }
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gain: &Tensor,
+        _bias: &Tensor,
+        _y: &Tensor,
+        grad_y: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = gain.elem_count();
+        let rows = x.elem_count() / d;
+        // One pass computes all three: rows of ∂L/∂x, then ∂L/∂g, then ∂L/∂b.
+        let packed =
+            x.apply_op3_no_bwd(gain, &grad_y.contiguous()?, &Backward { eps: self.eps })?;
+        let grad_x = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
+        let grad_gain = packed.narrow(0, rows, 1)?.reshape(gain.shape())?;
+        let grad_bias = packed.narrow(0, rows + 1, 1)?.reshape(gain.shape())?;
+        Ok((Some(grad_x), Some(grad_gain), Some(grad_bias)))
+    }
+}
+
+impl CustomOp3 for Backward {
+    fn name(&self) -> &'static str {
+        "relform-layer-norm-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = width(l1, [(l2, "gain"), (l2, "gain")])?;
+        let (x, g, dy) = (
+            elements(s1, l1, "input")?,
+            elements(s2, l2, "gain")?,
+            elements(s3, l3, "gradient")?,
+        );
+        if dy.len() != x.len() {
+            candle_core::bail!(
+                "layer norm backward: gradient of {} elements for {}",
+                dy.len(),
+                x.len()
+            );
+        }
+        let rows = x.len() / d;
+        let mut out = vec![0f32; (rows + 2) * d];
+        let (grad_x, sums) = out.split_at_mut(rows * d);
+        let (mut grad_gain, mut grad_bias) = (vec![0f64; d], vec![0f64; d]);
+        let mut normalized = vec![0f32; d];
+        for ((row, dy_row), dx) in x
+            .chunks_exact(d)
+            .zip(dy.chunks_exact(d))
+            .zip(grad_x.chunks_exact_mut(d))
+        {
+            let (mean, r) = moments(row, self.eps);
+            let (mut mean_u, mut mean_ux) = (0f32, 0f32);
+            for k in 0..d {
+                normalized[k] = (row[k] - mean) * r;
+                let u = dy_row[k] * g[k];
+                mean_u += u;
+                mean_ux += u * normalized[k];
+                grad_gain[k] += (dy_row[k] * normalized[k]) as f64;
+                grad_bias[k] += dy_row[k] as f64;
+            }
+            mean_u /= d as f32;
+            mean_ux /= d as f32;
+            for k in 0..d {
+                dx[k] = r * (dy_row[k] * g[k] - mean_u - normalized[k] * mean_ux);
+            }
+        }
+        for k in 0..d {
+            sums[k] = grad_gain[k] as f32;
+            sums[d + k] = grad_bias[k] as f32;
+        }
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[rows + 2, d])))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+
+    fn close(a: &Tensor, b: &Tensor, tolerance: f32, what: &str) {
+        let (a, b) = (
+            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert!(
+                (x - y).abs() <= tolerance * (1.0 + y.abs()),
+                "{what}[{k}]: {x} vs {y}"
+            );
+        }
+    }
+
+    #[test]
+    fn matches_the_composed_layer_norm_forward_and_backward() {
+        let dev = &Device::Cpu;
+        let x =
+            Var::from_tensor(&(Tensor::randn(0f32, 3.0, (37, 19), dev).unwrap() + 2.0).unwrap())
+                .unwrap();
+        let g = Var::from_tensor(&Tensor::randn(1f32, 0.5, 19, dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 0.5, 19, dev).unwrap()).unwrap();
+        let weights = Tensor::randn(0f32, 1.0, (37, 19), dev).unwrap();
+        let fused = layer_norm(x.as_tensor(), g.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+        let reference =
+            candle_nn::ops::layer_norm_slow(x.as_tensor(), g.as_tensor(), b.as_tensor(), 1e-5)
+                .unwrap();
+        close(&fused, &reference, 1e-5, "y");
+        let grads = |y: &Tensor| {
+            (y * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap()
+        };
+        let (gf, gr) = (grads(&fused), grads(&reference));
+        for (var, what) in [(&x, "∂x"), (&g, "∂g"), (&b, "∂b")] {
+            close(
+                gf.get(var.as_tensor()).unwrap(),
+                gr.get(var.as_tensor()).unwrap(),
+                1e-4,
+                what,
+            );
+        }
+    }
+
+    #[test]
+    fn a_mismatched_gain_is_an_error_not_a_panic() {
+        let dev = &Device::Cpu;
+        let x = Tensor::ones((2, 4), DType::F32, dev).unwrap();
+        let g = Tensor::ones(3, DType::F32, dev).unwrap();
+        let err = layer_norm(&x, &g, &g, 1e-5).unwrap_err().to_string();
+        assert!(err.contains("gain has 3 elements"), "{err}");
+    }
+}
