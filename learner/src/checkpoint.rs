@@ -23,6 +23,7 @@ use candle_core::Tensor;
 
 use crate::curriculum::Curriculum;
 use crate::mappo::Mappo;
+use crate::optim::Adam;
 use crate::popart::{NormalizerState, ValueNormalization};
 use crate::run_config::RunConfig;
 
@@ -63,10 +64,17 @@ pub fn resolve(path: &Path) -> PathBuf {
     }
 }
 
-/// Writes `mappo`'s networks and optimizers and `state` to `path`, atomically.
-pub fn save(path: &Path, mappo: &Mappo, state: &TrainerState) -> anyhow::Result<()> {
+/// Writes `net` and `state` to `path`, atomically, with the optimizers' moments for a run's
+/// checkpoint (`optimizers` = the actor's and the critic's Adam), or without them for a policy
+/// export (`relform export`, a third of the size).
+pub fn save(
+    path: &Path,
+    net: &ActorCritic,
+    optimizers: Option<(&Adam, &Adam)>,
+    state: &TrainerState,
+) -> anyhow::Result<()> {
     let mut tensors: Vec<(String, Vec<f32>, Vec<usize>)> = Vec::new();
-    let params = &mappo.net.params;
+    let params = &net.params;
     for (name, var) in params.names().iter().zip(params.vars()) {
         tensors.push((
             format!("params.{name}"),
@@ -74,17 +82,20 @@ pub fn save(path: &Path, mappo: &Mappo, state: &TrainerState) -> anyhow::Result<
             var.dims().to_vec(),
         ));
     }
-    // The actor's optimizer holds the actor's parameters and the critic's the rest, in the
-    // networks' order, which is the order of `names`.
-    let (actor, critic) = (mappo.actor_adam.moments(), mappo.critic_adam.moments());
-    for (which, actor_m, critic_m) in [("first", actor.0, critic.0), ("second", actor.1, critic.1)]
-    {
-        for (name, m) in params.names().iter().zip(actor_m.iter().chain(critic_m)) {
-            tensors.push((
-                format!("adam.{which}.{name}"),
-                values(m)?,
-                m.dims().to_vec(),
-            ));
+    if let Some((actor, critic)) = optimizers {
+        // The actor's optimizer holds the actor's parameters and the critic's the rest, in the
+        // networks' order, which is the order of `names`.
+        let (actor, critic) = (actor.moments(), critic.moments());
+        for (which, actor_m, critic_m) in
+            [("first", actor.0, critic.0), ("second", actor.1, critic.1)]
+        {
+            for (name, m) in params.names().iter().zip(actor_m.iter().chain(critic_m)) {
+                tensors.push((
+                    format!("adam.{which}.{name}"),
+                    values(m)?,
+                    m.dims().to_vec(),
+                ));
+            }
         }
     }
     let bytes: Vec<Vec<u8>> = tensors
@@ -227,6 +238,18 @@ impl Checkpoint {
 
     /// Restores networks, optimizers and normalizer into `mappo`.
     pub fn restore(&self, mappo: &mut Mappo) -> anyhow::Result<()> {
+        if !self.tensors.keys().any(|k| k.starts_with("adam.")) {
+            bail!(
+                "{} is a policy export without optimizer state: it can be evaluated and rendered; training resumes from a run's checkpoint",
+                self.path.display()
+            );
+        }
+        if !self.tensors.keys().any(|k| k.starts_with("adam.")) {
+            bail!(
+                "{} is a policy export without optimizer state: it can be evaluated and rendered; training resumes from a run's checkpoint",
+                self.path.display()
+            );
+        }
         self.load_params(&mappo.net.params)?;
         let names: Vec<String> = mappo.net.params.names().to_vec();
         let dims: Vec<Vec<usize>> = mappo
@@ -264,6 +287,13 @@ impl Checkpoint {
         mappo.normalizer.restore(s.normalizer);
         Ok(())
     }
+}
+
+/// Writes the policy of the checkpoint at `from` (a run directory or file) to `to`, without the
+/// optimizer state: what `models/` ships.
+pub fn export(from: &Path, to: &Path) -> anyhow::Result<()> {
+    let ckpt = Checkpoint::load(from)?;
+    save(to, &ckpt.network()?, None, &ckpt.state)
 }
 
 /// A freshly initialized network for a scenario.
@@ -369,7 +399,13 @@ mod tests {
         let dir = temp_dir("roundtrip");
         let path = dir.join(FILE_NAME);
         let written = state(&config, &saved);
-        save(&path, &saved, &written).unwrap();
+        save(
+            &path,
+            &saved.net,
+            Some((&saved.actor_adam, &saved.critic_adam)),
+            &written,
+        )
+        .unwrap();
         assert!(!dir.join(format!(".{FILE_NAME}.partial")).exists());
 
         let ckpt = Checkpoint::load(&dir).unwrap();
@@ -402,7 +438,14 @@ mod tests {
         let config = run_config(sim.clone());
         let saved = mappo(&sim, 1);
         let dir = temp_dir("mismatch");
-        save(&dir.join(FILE_NAME), &saved, &state(&config, &saved)).unwrap();
+        let optimizers = Some((&saved.actor_adam, &saved.critic_adam));
+        save(
+            &dir.join(FILE_NAME),
+            &saved.net,
+            optimizers,
+            &state(&config, &saved),
+        )
+        .unwrap();
         let mut other_sim = sim.clone();
         other_sim.agents = 5;
         let err = Checkpoint::load(&dir)
@@ -414,6 +457,46 @@ mod tests {
             text.contains("actor.input_norm.weight") && text.contains("shape"),
             "{text}"
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_policy_export_evaluates_but_does_not_resume() {
+        let sim = sim::SimConfig::default();
+        let config = run_config(sim.clone());
+        let saved = mappo(&sim, 1);
+        let dir = temp_dir("export");
+        let optimizers = Some((&saved.actor_adam, &saved.critic_adam));
+        save(
+            &dir.join(FILE_NAME),
+            &saved.net,
+            optimizers,
+            &state(&config, &saved),
+        )
+        .unwrap();
+        let model = dir.join("model.safetensors");
+        export(&dir, &model).unwrap();
+        let (run_bytes, model_bytes) = (
+            std::fs::metadata(dir.join(FILE_NAME)).unwrap().len(),
+            std::fs::metadata(&model).unwrap().len(),
+        );
+        assert!(2 * model_bytes < run_bytes, "{model_bytes} vs {run_bytes}");
+        let exported = Checkpoint::load(&model).unwrap();
+        let mut a = vec![0.0; saved.net.params.len()];
+        let mut b = a.clone();
+        saved.net.params.write_flat(&mut a).unwrap();
+        exported
+            .network()
+            .unwrap()
+            .params
+            .write_flat(&mut b)
+            .unwrap();
+        assert_eq!(a, b);
+        let err = exported
+            .restore(&mut mappo(&sim, 2))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("policy export"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -27,6 +27,8 @@ enum Command {
     Render(RenderArgs),
     /// Draw a run's training curves as PNG files.
     Plot(PlotArgs),
+    /// Write a run's policy without its optimizer state (for models/).
+    Export(ExportArgs),
     /// Run episodes under a controller; write a JSON-lines trace and pictures.
     Sim(SimArgs),
     /// Measure throughput; prints one JSON object per line.
@@ -183,6 +185,17 @@ pub struct PlotArgs {
     pub out: Option<PathBuf>,
 }
 
+/// Options of `relform export`.
+#[derive(Args, Debug, Clone)]
+pub struct ExportArgs {
+    /// A run directory or a checkpoint file.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The policy file to write.
+    #[arg(long)]
+    pub output: PathBuf,
+}
+
 /// The policy shipped with the repository.
 pub const DEFAULT_MODEL: &str = "models/mpe-4-square.safetensors";
 
@@ -217,6 +230,7 @@ where
             }
             Ok(())
         }
+        Command::Export(args) => crate::checkpoint::export(&args.checkpoint, &args.output),
         Command::Sim(args) => simulate::run(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
         Command::Bench(BenchCommand::Transport(args)) => bench::transport(&args),

@@ -430,7 +430,8 @@ impl Trainer {
         };
         checkpoint::save(
             &self.run_dir.join(checkpoint::FILE_NAME),
-            &self.mappo,
+            &self.mappo.net,
+            Some((&self.mappo.actor_adam, &self.mappo.critic_adam)),
             &state,
         )
     }

@@ -337,3 +337,54 @@ fn bad_training_input_is_refused_by_name() {
         "{err}"
     );
 }
+
+#[test]
+fn ctrl_c_checkpoints_and_stops_the_actors() {
+    let dir = scratch("interrupt");
+    let (scenario, training) = write_configs(&dir);
+    let run = dir.join("run");
+    let mut learner = relform()
+        .args([
+            "train",
+            "--no-progress",
+            "--seed",
+            "3",
+            "--checkpoint-every",
+            "1000",
+            "--total-env-steps",
+            "1M",
+        ])
+        .arg("--config")
+        .arg(&scenario)
+        .arg("--train-config")
+        .arg(&training)
+        .arg("--run-dir")
+        .arg(&run)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = learner.id();
+    wait_for("iteration 2", Duration::from_secs(240), || {
+        metrics(&run).len() >= 2
+    });
+    let actors = children(pid);
+    assert_eq!(actors.len(), 1, "one actor process");
+    let sent = Command::new("kill")
+        .args(["-INT", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let status = learner.wait().unwrap();
+    assert!(
+        status.success(),
+        "an interrupted run ends cleanly: {status}"
+    );
+    assert!(
+        !actors.iter().any(|&a| alive(a)),
+        "the actor stopped with the learner"
+    );
+    // No checkpoint was due before 1000 iterations: this one is Ctrl-C's, of the last iteration.
+    let ckpt = learner::checkpoint::Checkpoint::load(&run).expect("a checkpoint on Ctrl-C");
+    assert_eq!(ckpt.state.iteration, metrics(&run).len() as u64);
+}
