@@ -295,7 +295,7 @@ fn tanh(x: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// One recurrent network: feature layers, GRU, head.
-pub struct RecurrentNet {
+struct RecurrentNet {
     /// (1, in), constant.
     input_scale: Tensor,
     input_norm: LayerNorm,
@@ -347,16 +347,6 @@ impl RecurrentNet {
         })
     }
 
-    /// One step for a batch: `x` (batch, in), `h` (batch, 64), `mask` (batch, 1) → (output, h').
-    pub fn step(
-        &self,
-        x: &Tensor,
-        h: &Tensor,
-        mask: &Tensor,
-    ) -> candle_core::Result<(Tensor, Tensor)> {
-        self.sequence(x, h, mask, 1)
-    }
-
     /// `steps` steps of a batch of sequences, time-major: `x` is (steps·batch, in) with row
     /// t·batch + b for step t of sequence b, `h0` (batch, 64) the states before step 0, `masks`
     /// (steps·batch, 1), 0 where an episode starts (the state is reset before that step).
@@ -364,7 +354,7 @@ impl RecurrentNet {
     /// (steps·batch, 64), in the same row order.
     ///
     /// Only the GRU runs step by step; the feature layers and the head see all steps at once.
-    pub fn sequence(
+    fn sequence(
         &self,
         x: &Tensor,
         h0: &Tensor,
@@ -395,23 +385,60 @@ impl RecurrentNet {
     }
 }
 
+/// Whether all agents share one actor and one critic (parameter sharing, the MAPPO default) or
+/// each agent slot has its own pair (separated policies, which the paper needs for asymmetric
+/// formations, where agents are not interchangeable).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sharing {
+    Shared,
+    /// One actor and one critic per slot; parameters `actor.{slot}.…`, `critic.{slot}.…`.
+    PerAgent {
+        slots: usize,
+    },
+}
+
 /// The actor (decentralized policy on one agent's observation) and the centralized critic.
+///
+/// Rows of every batch are agent slots fastest (`env · N_max + slot`, the chunk layout), so with
+/// separated policies slot i's rows are every N_max-th, from i.
 pub struct ActorCritic {
     pub shape: PolicyShape,
-    pub actor: RecurrentNet,
-    pub critic: RecurrentNet,
+    pub sharing: Sharing,
+    actors: Vec<RecurrentNet>,
+    critics: Vec<RecurrentNet>,
     pub params: ParamSet,
     pub device: Device,
 }
 
 impl ActorCritic {
     /// A freshly initialized pair for a scenario, deterministic in `seed`.
-    pub fn for_scenario(params: &WorldParams, seed: u64) -> candle_core::Result<Self> {
-        Self::new(PolicyShape::of(params), &InputScales::of(params), seed)
+    pub fn for_scenario(
+        params: &WorldParams,
+        per_agent: bool,
+        seed: u64,
+    ) -> candle_core::Result<Self> {
+        let sharing = if per_agent {
+            Sharing::PerAgent {
+                slots: params.layout.slots(),
+            }
+        } else {
+            Sharing::Shared
+        };
+        Self::new(
+            PolicyShape::of(params),
+            &InputScales::of(params),
+            sharing,
+            seed,
+        )
     }
 
     /// A freshly initialized pair, deterministic in `seed`.
-    pub fn new(shape: PolicyShape, scales: &InputScales, seed: u64) -> candle_core::Result<Self> {
+    pub fn new(
+        shape: PolicyShape,
+        scales: &InputScales,
+        sharing: Sharing,
+        seed: u64,
+    ) -> candle_core::Result<Self> {
         if scales.obs.len() != shape.obs_width || scales.shared.len() != shape.shared_width {
             candle_core::bail!(
                 "input scales of widths {}/{} for observations of widths {}/{}",
@@ -427,29 +454,53 @@ impl ActorCritic {
             device: device.clone(),
         };
         let mut params = ParamSet::default();
-        let actor = RecurrentNet::new(
-            &mut params,
-            &mut init,
-            "actor",
-            &scales.obs,
-            shape.actions,
-            POLICY_HEAD_GAIN,
-        )?;
-        let critic = RecurrentNet::new(
-            &mut params,
-            &mut init,
-            "critic",
-            &scales.shared,
-            1,
-            UNIT_GAIN,
-        )?;
+        let names = |net: &str| -> Vec<String> {
+            match sharing {
+                Sharing::Shared => vec![net.to_string()],
+                Sharing::PerAgent { slots } => (0..slots).map(|i| format!("{net}.{i}")).collect(),
+            }
+        };
+        let mut build = |name: &String, input: &[f32], out: usize, gain: f64| {
+            RecurrentNet::new(&mut params, &mut init, name, input, out, gain)
+        };
+        let actors = names("actor")
+            .iter()
+            .map(|n| build(n, &scales.obs, shape.actions, POLICY_HEAD_GAIN))
+            .collect::<candle_core::Result<_>>()?;
+        let critics = names("critic")
+            .iter()
+            .map(|n| build(n, &scales.shared, 1, UNIT_GAIN))
+            .collect::<candle_core::Result<_>>()?;
         Ok(ActorCritic {
             shape,
-            actor,
-            critic,
+            sharing,
+            actors,
+            critics,
             params,
             device,
         })
+    }
+
+    /// The actor over `steps` steps of a batch ([`RecurrentNet::sequence`]): logits and states.
+    pub fn actor_sequence(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        masks: &Tensor,
+        steps: usize,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        per_slot(&self.actors, x, h0, masks, steps)
+    }
+
+    /// The critic likewise: values (normalized, see [`ValueScale`]) and states.
+    pub fn critic_sequence(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        masks: &Tensor,
+        steps: usize,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        per_slot(&self.critics, x, h0, masks, steps)
     }
 
     /// A (rows, width) tensor from a row-major slice.
@@ -462,6 +513,39 @@ impl ActorCritic {
         let m: Vec<f32> = reset.iter().map(|&r| if r { 0.0 } else { 1.0 }).collect();
         Tensor::from_vec(m, (reset.len(), 1), &self.device)
     }
+}
+
+/// Runs `nets` over a batch: the one shared net over all rows, or net i over slot i's rows
+/// (every `nets.len()`-th), reassembled in the batch's row order.
+fn per_slot(
+    nets: &[RecurrentNet],
+    x: &Tensor,
+    h0: &Tensor,
+    masks: &Tensor,
+    steps: usize,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    if let [net] = nets {
+        return net.sequence(x, h0, masks, steps);
+    }
+    let n = nets.len();
+    let slot = |t: &Tensor, i: usize| -> candle_core::Result<Tensor> {
+        let (rows, width) = t.dims2()?;
+        t.reshape((rows / n, n, width))?
+            .narrow(1, i, 1)?
+            .squeeze(1)?
+            .contiguous()
+    };
+    let (mut outputs, mut states) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for (i, net) in nets.iter().enumerate() {
+        let (o, s) = net.sequence(&slot(x, i)?, &slot(h0, i)?, &slot(masks, i)?, steps)?;
+        outputs.push(o);
+        states.push(s);
+    }
+    let join = |parts: Vec<Tensor>| -> candle_core::Result<Tensor> {
+        let (rows, width) = parts[0].dims2()?;
+        Tensor::stack(&parts, 1)?.reshape((rows * n, width))
+    };
+    Ok((join(outputs)?, join(states)?))
 }
 
 /// How the critic's output maps to a value in reward units: v = std · output + mean. The learner
@@ -582,7 +666,7 @@ mod tests {
 
     #[test]
     fn weights_are_orthogonal_with_the_reference_gains_and_biases_are_zero() {
-        let sut = ActorCritic::new(SHAPE, &unit_scales(), 3).unwrap();
+        let sut = ActorCritic::new(SHAPE, &unit_scales(), Sharing::Shared, 3).unwrap();
         let mut checked = 0;
         for (name, var) in sut.params.names().iter().zip(sut.params.vars()) {
             let t = var.as_tensor();
@@ -626,12 +710,53 @@ mod tests {
     #[test]
     fn the_same_seed_builds_the_same_network() {
         let (a, b) = (
-            ActorCritic::new(SHAPE, &unit_scales(), 5).unwrap(),
-            ActorCritic::new(SHAPE, &unit_scales(), 5).unwrap(),
+            ActorCritic::new(SHAPE, &unit_scales(), Sharing::Shared, 5).unwrap(),
+            ActorCritic::new(SHAPE, &unit_scales(), Sharing::Shared, 5).unwrap(),
         );
         let (mut wa, mut wb) = (vec![0.0; a.params.len()], vec![0.0; b.params.len()]);
         a.params.write_flat(&mut wa).unwrap();
         b.params.write_flat(&mut wb).unwrap();
         assert_eq!(wa, wb);
+    }
+
+    #[test]
+    fn separated_policies_run_each_slot_through_its_own_network() {
+        let slots = 4;
+        let shared = ActorCritic::new(SHAPE, &unit_scales(), Sharing::Shared, 1).unwrap();
+        let per = ActorCritic::new(SHAPE, &unit_scales(), Sharing::PerAgent { slots }, 2).unwrap();
+        // Every slot's network a copy of the shared one: the outputs must be the shared ones.
+        for (name, var) in per.params.names().iter().zip(per.params.vars()) {
+            let (net, rest) = name.split_once('.').unwrap();
+            let (_, layer) = rest.split_once('.').unwrap();
+            var.set(
+                shared
+                    .params
+                    .var(&format!("{net}.{layer}"))
+                    .unwrap()
+                    .as_tensor(),
+            )
+            .unwrap();
+        }
+        let dev = &Device::Cpu;
+        let (steps, batch) = (3, 2 * slots);
+        let x = Tensor::randn(0f32, 1.0, (steps * batch, 18), dev).unwrap();
+        let h0 = Tensor::randn(0f32, 1.0, (batch, HIDDEN), dev).unwrap();
+        let masks = Tensor::ones((steps * batch, 1), DType::F32, dev).unwrap();
+        let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();
+        let (a, _) = shared.actor_sequence(&x, &h0, &masks, steps).unwrap();
+        let (b, _) = per.actor_sequence(&x, &h0, &masks, steps).unwrap();
+        for (ra, rb) in rows(&a).iter().zip(&rows(&b)) {
+            for (u, v) in ra.iter().zip(rb) {
+                assert!((u - v).abs() < 1e-5, "{u} vs {v}");
+            }
+        }
+        // Changing slot 1's head changes exactly the rows of slot 1.
+        let head = per.params.var("actor.1.head.bias").unwrap();
+        head.set(&(head.as_tensor() + 1.0).unwrap()).unwrap();
+        let (c, _) = per.actor_sequence(&x, &h0, &masks, steps).unwrap();
+        for (row, (rb, rc)) in rows(&b).iter().zip(&rows(&c)).enumerate() {
+            let moved = rb.iter().zip(rc).any(|(u, v)| (u - v).abs() > 0.5);
+            assert_eq!(moved, row % slots == 1, "row {row}");
+        }
     }
 }

@@ -34,6 +34,8 @@ pub struct CollectorSettings {
     pub seed: u64,
     /// Threads stepping the environments (a private pool, apart from candle's).
     pub sim_threads: usize,
+    /// Separated per-agent policies instead of one shared.
+    pub per_agent_policies: bool,
 }
 
 /// A policy's rollouts over one `VecEnv`, chunk after chunk.
@@ -66,7 +68,8 @@ impl Collector {
             settings.sim_threads,
         )?;
         let layout = env.layout();
-        let policy = ActorCritic::for_scenario(env.params(), policy_seed)?;
+        let policy =
+            ActorCritic::for_scenario(env.params(), settings.per_agent_policies, policy_seed)?;
         let shape = policy.shape;
         let rows = settings.envs * layout.slots();
         let dims = ChunkDims {
@@ -190,10 +193,12 @@ impl Collector {
         // Bootstrap value of o_T; the critic's state is not advanced by it (o_T is o_0 next time).
         let obs_last = &chunk.shared_obs[t_max * rows * sw..];
         let mask = self.policy.masks(&self.starts)?;
-        let (v, _) =
-            self.policy
-                .critic
-                .step(&self.policy.batch(obs_last, rows)?, &self.critic_h, &mask)?;
+        let (v, _) = self.policy.critic_sequence(
+            &self.policy.batch(obs_last, rows)?,
+            &self.critic_h,
+            &mask,
+            1,
+        )?;
         let bootstrap = &mut chunk.values[t_max * rows..];
         bootstrap.copy_from_slice(&v.flatten_all()?.to_vec1::<f32>()?);
         self.value_scale.apply(bootstrap);
@@ -227,12 +232,13 @@ impl Collector {
         let mask = self.policy.masks(&self.starts)?;
         let (logits, actor_h) =
             self.policy
-                .actor
-                .step(&self.policy.batch(obs, rows)?, &self.actor_h, &mask)?;
-        let (value, critic_h) =
-            self.policy
-                .critic
-                .step(&self.policy.batch(shared, rows)?, &self.critic_h, &mask)?;
+                .actor_sequence(&self.policy.batch(obs, rows)?, &self.actor_h, &mask, 1)?;
+        let (value, critic_h) = self.policy.critic_sequence(
+            &self.policy.batch(shared, rows)?,
+            &self.critic_h,
+            &mask,
+            1,
+        )?;
         // Detached: the parameters are trainable variables, so every op output records its
         // inputs for backpropagation, and a carried state would chain the whole rollout's graph
         // behind it — memory growing with every step (every allocation a fresh, faulting page).
@@ -286,6 +292,7 @@ mod tests {
             max_episodes: 2,
             seed: 1,
             sim_threads: 1,
+            per_agent_policies: false,
         };
         let mut sut = Collector::new(&settings, 1).unwrap();
         let dims = sut.dims();

@@ -206,7 +206,7 @@ impl Checkpoint {
     /// A network holding the checkpoint's parameters, built for the scenario it was trained in
     /// (its shape and input scales come from there).
     pub fn network(&self) -> anyhow::Result<ActorCritic> {
-        let net = network_for(&self.config.sim, 0)?;
+        let net = network_for(&self.config.sim, self.config.mappo.per_agent_policies, 0)?;
         self.load_params(&net.params)?;
         Ok(net)
     }
@@ -297,9 +297,17 @@ pub fn export(from: &Path, to: &Path) -> anyhow::Result<()> {
 }
 
 /// A freshly initialized network for a scenario.
-pub fn network_for(config: &sim::SimConfig, seed: u64) -> anyhow::Result<ActorCritic> {
+pub fn network_for(
+    config: &sim::SimConfig,
+    per_agent_policies: bool,
+    seed: u64,
+) -> anyhow::Result<ActorCritic> {
     let params = sim::WorldParams::new(config.clone())?;
-    Ok(ActorCritic::for_scenario(&params, seed)?)
+    Ok(ActorCritic::for_scenario(
+        &params,
+        per_agent_policies,
+        seed,
+    )?)
 }
 
 #[cfg(test)]
@@ -323,7 +331,11 @@ mod tests {
     }
 
     fn mappo(sim: &sim::SimConfig, seed: u64) -> Mappo {
-        Mappo::new(MappoConfig::default(), network_for(sim, seed).unwrap()).unwrap()
+        Mappo::new(
+            MappoConfig::default(),
+            network_for(sim, false, seed).unwrap(),
+        )
+        .unwrap()
     }
 
     fn state(config: &RunConfig, m: &Mappo) -> TrainerState {
@@ -394,7 +406,7 @@ mod tests {
         );
         saved
             .normalizer
-            .update(&[3.0, 9.0, -4.0], (&head.0, &head.1))
+            .update(&[3.0, 9.0, -4.0], &[(&head.0, &head.1)])
             .unwrap();
         let dir = temp_dir("roundtrip");
         let path = dir.join(FILE_NAME);

@@ -112,6 +112,10 @@ pub struct TrainArgs {
     /// instead of waiting for each new policy.
     #[arg(long = "async", conflicts_with = "resume")]
     pub r#async: bool,
+    /// One actor and one critic per agent instead of one shared by all (for asymmetric
+    /// formations).
+    #[arg(long, conflicts_with = "resume")]
+    pub per_agent_policies: bool,
     /// A checkpoint every this many iterations (and at the end).
     #[arg(long, default_value_t = train::DEFAULT_CHECKPOINT_EVERY, conflicts_with = "resume")]
     pub checkpoint_every: u64,
@@ -288,6 +292,9 @@ mod actor_args {
         /// Seed of the initial network.
         #[arg(long)]
         pub policy_seed: u64,
+        /// Separated per-agent policies instead of one shared.
+        #[arg(long)]
+        pub per_agent_policies: bool,
         /// Sync mode: chunks per policy version before waiting for the next one.
         #[arg(long)]
         pub chunks_per_version: Option<u64>,
@@ -331,6 +338,9 @@ mod actor_args {
                 "--backpressure-timeout-s".into(),
                 self.backpressure_timeout_s.to_string(),
             ];
+            if self.per_agent_policies {
+                args.push("--per-agent-policies".into());
+            }
             if let Some(k) = self.chunks_per_version {
                 args.extend(["--chunks-per-version".into(), k.to_string()]);
             }
@@ -346,6 +356,7 @@ mod actor_args {
                 max_episodes: self.max_episodes,
                 seed: actor_seed(self.seed, actor_id),
                 sim_threads: self.sim_threads,
+                per_agent_policies: self.per_agent_policies,
             })
         }
     }

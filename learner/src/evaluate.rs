@@ -60,10 +60,8 @@ impl PolicyDriver {
         after_step(world)?;
         loop {
             let mask = self.net.masks(&vec![self.starts; slots])?;
-            let (logits, h) =
-                self.net
-                    .actor
-                    .step(&self.net.batch(&buffers.obs, slots)?, &self.state, &mask)?;
+            let obs = self.net.batch(&buffers.obs, slots)?;
+            let (logits, h) = self.net.actor_sequence(&obs, &self.state, &mask, 1)?;
             self.state = h.detach();
             self.starts = false;
             let lp = log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?;
@@ -153,7 +151,7 @@ fn setup(
         sim.validate()?;
     }
     // The scenario's own network shape first, so a mismatch names the tensor that differs.
-    crate::checkpoint::network_for(&sim, 0)
+    crate::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
         .and_then(|fresh| ckpt.load_params(&fresh.params))
         .context("the scenario's observations do not fit the checkpoint's network")?;
     let net = ckpt.network()?;

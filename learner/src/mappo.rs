@@ -62,6 +62,10 @@ pub struct MappoConfig {
     pub value_normalization: ValueNormalization,
     /// β of the normalizer's running statistics. (default 0.99999: reference.)
     pub normalizer_beta: f64,
+    /// One actor and one critic per agent slot instead of one shared by all. (default false:
+    /// parameter sharing, the reference's default; the paper separates them for asymmetric
+    /// formations.)
+    pub per_agent_policies: bool,
 }
 
 impl Default for MappoConfig {
@@ -85,6 +89,7 @@ impl Default for MappoConfig {
             },
             value_normalization: ValueNormalization::PopArt,
             normalizer_beta: 0.99999,
+            per_agent_policies: false,
         }
     }
 }
@@ -216,8 +221,8 @@ pub struct Mappo {
 /// Name prefixes of the two networks' parameters (`actors::policy`).
 const ACTOR_PREFIX: &str = "actor.";
 const CRITIC_PREFIX: &str = "critic.";
-/// Names of the critic's last layer, which PopArt rescales.
-const VALUE_HEAD: (&str, &str) = ("critic.head.weight", "critic.head.bias");
+/// Name endings of a critic's last layer, which PopArt rescales.
+const VALUE_HEAD: (&str, &str) = ("head.weight", "head.bias");
 
 impl Mappo {
     pub fn new(config: MappoConfig, net: ActorCritic) -> candle_core::Result<Self> {
@@ -262,15 +267,22 @@ impl Mappo {
         let targets = self.normalizer.normalize(&batch.targets)?;
         let old_values = self.normalizer.normalize(&batch.old_values)?;
 
-        let mut order: Vec<usize> = (0..batch.sequences).collect();
-        let per_minibatch = batch.sequences.div_ceil(c.minibatches);
+        // Minibatches are drawn in whole environments (the N_max sequences of one environment's
+        // slots stay together), so separated policies find slot i at every N_max-th row.
+        let slots = batch.slots;
+        let mut order: Vec<usize> = (0..batch.sequences / slots).collect();
+        let per_minibatch = order.len().div_ceil(c.minibatches);
         let mut passes = 0usize;
         for _ in 0..c.epochs {
             if c.minibatches > 1 {
                 order.shuffle(rng);
             }
-            for group in order.chunks(per_minibatch) {
-                let mb = batch.select(group, &targets, &old_values)?;
+            for envs in order.chunks(per_minibatch) {
+                let group: Vec<usize> = envs
+                    .iter()
+                    .flat_map(|&e| e * slots..(e + 1) * slots)
+                    .collect();
+                let mb = batch.select(&group, &targets, &old_values)?;
                 let pass = self.minibatch_step(&mb, iteration)?;
                 stats.policy_loss += pass.policy_loss;
                 stats.value_loss += pass.value_loss;
@@ -367,17 +379,8 @@ impl Mappo {
             }
         }
         let explained_variance = 1.0 - variance(&active_residuals) / variance(&active_targets);
-        let (head_w, head_b) = (
-            self.net
-                .params
-                .var(VALUE_HEAD.0)
-                .expect("the critic has a head"),
-            self.net
-                .params
-                .var(VALUE_HEAD.1)
-                .expect("the critic has a head"),
-        );
-        self.normalizer.update(&active_targets, (head_w, head_b))?;
+        self.normalizer
+            .update(&active_targets, &Self::value_heads(&self.net.params))?;
 
         // Advantages normalized over active samples only.
         let active_adv: Vec<f32> = advantages
@@ -400,16 +403,10 @@ impl Mappo {
         let mut critic_h0 = Vec::with_capacity(sequences * hidden);
         for (k, chunk) in chunks.iter().enumerate() {
             let mask = Tensor::from_slice(&masks[k], (steps * rows, 1), &device)?;
-            for (net, input, width, stored, out) in [
+            for (is_actor, input, width, stored, out) in [
+                (true, chunk.obs, w, chunk.actor_hidden, &mut actor_h0),
                 (
-                    &self.net.actor,
-                    chunk.obs,
-                    w,
-                    chunk.actor_hidden,
-                    &mut actor_h0,
-                ),
-                (
-                    &self.net.critic,
+                    false,
                     chunk.shared_obs,
                     sw,
                     chunk.critic_hidden,
@@ -424,7 +421,11 @@ impl Mappo {
                         &device,
                     )?;
                     let h = Tensor::from_slice(stored, (rows, hidden), &device)?;
-                    let (_, states) = net.sequence(&x, &h, &mask, steps)?;
+                    let (_, states) = if is_actor {
+                        self.net.actor_sequence(&x, &h, &mask, steps)?
+                    } else {
+                        self.net.critic_sequence(&x, &h, &mask, steps)?
+                    };
                     for s in 1..per_chunk {
                         let after = states.narrow(0, (s * len - 1) * rows, rows)?;
                         out.extend(after.flatten_all()?.to_vec1::<f32>()?);
@@ -459,6 +460,7 @@ impl Mappo {
         let active_count = active_f.iter().sum::<f32>().max(1.0);
         Ok(Batch {
             device: device.clone(),
+            slots: d.slots as usize,
             steps: len,
             sequences,
             samples: n,
@@ -491,8 +493,7 @@ impl Mappo {
 
         let (logits, _) = self
             .net
-            .actor
-            .sequence(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
+            .actor_sequence(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
         let log_probs = log_softmax(&logits)?;
         let new_log_prob = log_probs.gather(&mb.actions, D::Minus1)?;
         let entropy = (log_probs.exp()? * &log_probs)?
@@ -507,8 +508,7 @@ impl Mappo {
 
         let (values, _) =
             self.net
-                .critic
-                .sequence(&mb.shared_obs, &mb.critic_h0, &mb.masks, mb.steps)?;
+                .critic_sequence(&mb.shared_obs, &mb.critic_h0, &mb.masks, mb.steps)?;
         let values_clipped = (&mb.old_values + (&values - &mb.old_values)?.clamp(-eps, eps)?)?;
         let delta = c.huber_delta as f64;
         let value_loss = masked_mean(
@@ -559,6 +559,25 @@ impl Mappo {
         })
     }
 
+    /// Every critic's (head weight, head bias): one, or one per slot with separated policies.
+    fn value_heads(p: &actors::policy::ParamSet) -> Vec<(&Var, &Var)> {
+        let critic = |n: &&String| n.starts_with(CRITIC_PREFIX);
+        let weights = p
+            .names()
+            .iter()
+            .filter(critic)
+            .filter(|n| n.ends_with(VALUE_HEAD.0));
+        let biases = p
+            .names()
+            .iter()
+            .filter(critic)
+            .filter(|n| n.ends_with(VALUE_HEAD.1));
+        weights
+            .zip(biases)
+            .filter_map(|(w, b)| Some((p.var(w)?, p.var(b)?)))
+            .collect()
+    }
+
     /// The weights message's normalizer section.
     pub fn normalizer_section(&self) -> [f32; actors::policy::ValueScale::FLOATS] {
         self.normalizer.scale().to_normalizer()
@@ -604,6 +623,8 @@ impl SequenceLayout {
 /// The whole batch, time-major.
 struct Batch {
     device: Device,
+    /// N_max: sequences of one environment's slots are consecutive.
+    slots: usize,
     steps: usize,
     sequences: usize,
     samples: usize,
@@ -790,7 +811,7 @@ mod tests {
         }
     }
 
-    fn setup(steps: usize) -> (Mappo, Collector) {
+    fn setup(steps: usize, per_agent: bool) -> (Mappo, Collector) {
         let mut config = SimConfig {
             agents: 3,
             ..SimConfig::default()
@@ -804,13 +825,15 @@ mod tests {
             max_episodes: 6,
             seed: 4,
             sim_threads: 1,
+            per_agent_policies: per_agent,
         };
         let collector = Collector::new(&settings, 9).unwrap();
         let params = sim::WorldParams::new(settings.config.clone()).unwrap();
-        let net = ActorCritic::for_scenario(&params, 9).unwrap();
+        let net = ActorCritic::for_scenario(&params, per_agent, 9).unwrap();
         let mappo = Mappo::new(
             MappoConfig {
                 epochs: 2,
+                per_agent_policies: per_agent,
                 ..MappoConfig::default()
             },
             net,
@@ -829,7 +852,7 @@ mod tests {
     fn recomputed_sequence_start_states_are_the_behaviour_policys() {
         // Chunk A's state after its last step is what chunk B stores as its start state: the
         // learner's recomputation over A (with A's masks) must arrive at it.
-        let (mappo, mut collector) = setup(20);
+        let (mappo, mut collector) = setup(20, false);
         let chunks = Chunks::collect(&mut collector, 2);
         let views = chunks.views();
         let (a, b) = (&views[0], &views[1]);
@@ -854,7 +877,7 @@ mod tests {
         .unwrap();
         let h0 = Tensor::from_slice(a.actor_hidden, (rows, 64), dev).unwrap();
         let m = Tensor::from_slice(&masks, (steps * rows, 1), dev).unwrap();
-        let (_, states) = mappo.net.actor.sequence(&x, &h0, &m, steps).unwrap();
+        let (_, states) = mappo.net.actor_sequence(&x, &h0, &m, steps).unwrap();
         let last = states
             .narrow(0, (steps - 1) * rows, rows)
             .unwrap()
@@ -875,7 +898,13 @@ mod tests {
 
     #[test]
     fn an_update_trains_every_parameter_and_keeps_popart_outputs() {
-        let (mut mappo, mut collector) = setup(20);
+        for per_agent in [false, true] {
+            every_parameter_trains(per_agent);
+        }
+    }
+
+    fn every_parameter_trains(per_agent: bool) {
+        let (mut mappo, mut collector) = setup(20, per_agent);
         let chunks = Chunks::collect(&mut collector, 2);
         let before = flat(&mappo.net.params);
         let stats = mappo
@@ -904,9 +933,15 @@ mod tests {
 
     #[test]
     fn minibatches_and_one_batch_see_the_same_samples() {
-        let (mut one, mut collector) = setup(20);
+        for per_agent in [false, true] {
+            minibatches_match_one_batch(per_agent);
+        }
+    }
+
+    fn minibatches_match_one_batch(per_agent: bool) {
+        let (mut one, mut collector) = setup(20, per_agent);
         let chunks = Chunks::collect(&mut collector, 1);
-        let (mut split, _) = setup(20);
+        let (mut split, _) = setup(20, per_agent);
         split.config.minibatches = 3;
         let a = one
             .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 1)
@@ -922,7 +957,7 @@ mod tests {
 
     #[test]
     fn a_non_finite_observation_refuses_the_update_and_names_it() {
-        let (mut mappo, mut collector) = setup(10);
+        let (mut mappo, mut collector) = setup(10, false);
         let mut chunks = Chunks::collect(&mut collector, 1);
         let skip = Chunks::skip(&chunks.buffers[0]);
         let layout = ChunkLayout::of(&chunks.headers[0].dims).unwrap();

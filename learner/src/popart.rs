@@ -94,9 +94,9 @@ impl ValueNormalizer {
         }
     }
 
-    /// Folds a batch of value targets into the statistics; for PopArt, rescales the critic's
+    /// Folds a batch of value targets into the statistics; for PopArt, rescales every critic
     /// head (`weight` (1, 64), `bias` (1)) so that its un-normalized outputs are unchanged.
-    pub fn update(&mut self, targets: &[f32], head: (&Var, &Var)) -> candle_core::Result<()> {
+    pub fn update(&mut self, targets: &[f32], heads: &[(&Var, &Var)]) -> candle_core::Result<()> {
         if self.kind == ValueNormalization::None || targets.is_empty() {
             return Ok(());
         }
@@ -111,13 +111,14 @@ impl ValueNormalizer {
         s.debias = b * s.debias + (1.0 - b);
         if self.kind == ValueNormalization::PopArt {
             let (new_mean, new_std) = self.stats();
-            let (weight, bias) = head;
-            weight.set(&weight.as_tensor().affine(old_std / new_std, 0.0)?)?;
-            bias.set(
-                &bias
-                    .as_tensor()
-                    .affine(old_std / new_std, (old_mean - new_mean) / new_std)?,
-            )?;
+            for (weight, bias) in heads {
+                weight.set(&weight.as_tensor().affine(old_std / new_std, 0.0)?)?;
+                bias.set(
+                    &bias
+                        .as_tensor()
+                        .affine(old_std / new_std, (old_mean - new_mean) / new_std)?,
+                )?;
+            }
         }
         Ok(())
     }
@@ -169,7 +170,7 @@ mod tests {
             let targets: Vec<f32> = (0..64)
                 .map(|i| scale * (i as f32 - 20.0 + k as f32))
                 .collect();
-            sut.update(&targets, (&h.0, &h.1)).unwrap();
+            sut.update(&targets, &[(&h.0, &h.1)]).unwrap();
             let after = values(&sut, &h, &features);
             // f32 round-off grows with the scale σ of the outputs.
             let tolerance = 1e-5 * sut.stats().1 as f32;
@@ -188,7 +189,7 @@ mod tests {
     fn the_running_normalizer_leaves_the_head_alone_and_none_is_the_identity() {
         let h = head(&[1.0, 2.0], 0.5);
         let mut running = ValueNormalizer::new(ValueNormalization::Running, 0.9);
-        running.update(&[10.0, 30.0], (&h.0, &h.1)).unwrap();
+        running.update(&[10.0, 30.0], &[(&h.0, &h.1)]).unwrap();
         assert_eq!(
             h.0.as_tensor()
                 .flatten_all()
@@ -202,7 +203,7 @@ mod tests {
         assert!((mean - 20.0).abs() < 1e-9 && (std - 10.0).abs() < 1e-9);
 
         let mut none = ValueNormalizer::new(ValueNormalization::None, 0.9);
-        none.update(&[10.0, 30.0], (&h.0, &h.1)).unwrap();
+        none.update(&[10.0, 30.0], &[(&h.0, &h.1)]).unwrap();
         assert_eq!(none.stats(), (0.0, 1.0));
     }
 
@@ -214,7 +215,7 @@ mod tests {
         let batches = [[1.0f32, 3.0], [10.0, 14.0], [-2.0, 0.0]];
         let (mut m, mut s, mut d) = (0.0f64, 0.0, 0.0);
         for batch in &batches {
-            sut.update(batch, (&h.0, &h.1)).unwrap();
+            sut.update(batch, &[(&h.0, &h.1)]).unwrap();
             let mean = batch.iter().map(|&x| x as f64).sum::<f64>() / 2.0;
             let sq = batch.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / 2.0;
             m = beta * m + (1.0 - beta) * mean;

@@ -108,7 +108,8 @@ fn fresh_config(args: &TrainArgs) -> anyhow::Result<RunConfig> {
     if let CurriculumPlan::Fixed(schedule) = &curriculum {
         sim.scenario.level = schedule[0].0;
     }
-    let mappo: MappoConfig = file.mappo;
+    let mut mappo: MappoConfig = file.mappo;
+    mappo.per_agent_policies |= args.per_agent_policies;
     let config = RunConfig {
         seed: args.seed,
         total_env_steps: args.total_env_steps.unwrap_or(DEFAULT_TOTAL_ENV_STEPS),
@@ -146,7 +147,8 @@ impl Trainer {
         run_dir: PathBuf,
         show_progress: bool,
     ) -> anyhow::Result<Self> {
-        let net = checkpoint::network_for(&config.sim, config.seed)?;
+        let net =
+            checkpoint::network_for(&config.sim, config.mappo.per_agent_policies, config.seed)?;
         let mut mappo = Mappo::new(config.mappo.clone(), net)?;
         let mut trainer = Trainer {
             curriculum: Curriculum::new(config.curriculum.clone(), config.sim.scenario.level),
@@ -223,6 +225,7 @@ impl Trainer {
             seed: sim::vec_env::episode_seed(self.config.seed, 0, self.iteration),
             sim_threads: r.sim_threads,
             policy_seed: self.config.seed,
+            per_agent_policies: self.config.mappo.per_agent_policies,
             chunks_per_version: (r.mode == RolloutMode::Sync).then_some(r.chunks_per_actor as u64),
             backpressure_timeout_s: COLLECT_TIMEOUT.as_secs_f64(),
         };

@@ -39,6 +39,7 @@ fn launch(run_id: u64, chunks_per_version: Option<u64>) -> ActorLaunch {
         seed: 41,
         sim_threads: 1,
         policy_seed: 9,
+        per_agent_policies: false,
         chunks_per_version,
         backpressure_timeout_s: 60.0,
     }
@@ -53,6 +54,7 @@ fn local_collector(l: &ActorLaunch, actor: u32) -> Collector {
         max_episodes: l.max_episodes,
         seed: actor_seed(l.seed, actor),
         sim_threads: l.sim_threads,
+        per_agent_policies: l.per_agent_policies,
     };
     Collector::new(&settings, l.policy_seed).unwrap()
 }

@@ -331,6 +331,7 @@ fn rollout(args: &TransportBenchArgs) -> anyhow::Result<Line> {
         max_episodes: 16,
         seed: 1,
         sim_threads: 1,
+        per_agent_policies: false,
     };
     let mut collector = Collector::new(&settings, 1)?;
     let dims = collector.dims();
