@@ -148,9 +148,9 @@ pub struct EvalArgs {
     /// Episode k uses seed + k.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// Sample actions from the policy instead of taking the most probable.
+    /// Take the most probable action instead of sampling from the policy (seeded).
     #[arg(long)]
-    pub sample: bool,
+    pub greedy: bool,
     /// One JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -169,8 +169,9 @@ pub struct RenderArgs {
     /// The episode's seed.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
+    /// Take the most probable action instead of sampling from the policy (seeded).
     #[arg(long)]
-    pub sample: bool,
+    pub greedy: bool,
     /// The GIF to write.
     #[arg(long, default_value = "runs/render/episode.gif")]
     pub output: PathBuf,

@@ -2,9 +2,14 @@
 //! driving seeded episodes, in-process.
 //!
 //! The actor network alone decides, from each agent's relative observation (the critic is a
-//! training device). Actions are the most probable ones unless sampling is asked for, as the
-//! MAPPO reference evaluates. Episode k of a run with seed S is `World::reset(S + k)`, the same
-//! episode `relform sim --seed S` shows under another controller.
+//! training device). Actions are sampled from the policy, seeded, as in training; `--greedy`
+//! takes the most probable instead (the MAPPO reference's evaluation). Sampling is the default
+//! because a policy over a handful of discrete (speed, turn) actions steers finely by mixing
+//! them: the 4-agent policy of docs/RESULTS.md holds E/G 0.24 sampled and 1.36 greedy over the
+//! same 40 episodes, its greedy agents drifting apart on the one action each prefers.
+//!
+//! Episode k of a run with seed S is `World::reset(S + k)`, the same episode `relform sim --seed
+//! S` shows under another controller.
 
 use anyhow::Context;
 use candle_core::Tensor;
@@ -162,7 +167,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let (ckpt, net, sim) = setup(&args.checkpoint, args.config.as_deref(), args.level)?;
     let level = sim.scenario.level;
     let mut world = World::new(Arc::new(WorldParams::new(sim)?), level, args.seed)?;
-    let mut driver = PolicyDriver::new(net, args.sample.then_some(args.seed))?;
+    let mut driver = PolicyDriver::new(net, (!args.greedy).then_some(args.seed))?;
     let mut all = Vec::with_capacity(args.episodes);
     for k in 0..args.episodes as u64 {
         world.reset(args.seed + k);
@@ -223,7 +228,7 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
     }
     let mut gif = GifRecorder::create(&args.output, frame_ms)?;
     let stats =
-        PolicyDriver::new(net, args.sample.then_some(args.seed))?.episode(&mut world, |w| {
+        PolicyDriver::new(net, (!args.greedy).then_some(args.seed))?.episode(&mut world, |w| {
             if w.t() % every == 0 {
                 gif.add_frame(w)?;
             }
@@ -232,4 +237,72 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string(&stats)?);
     eprintln!("wrote {}", args.output.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use actors::rollout::{Collector, CollectorSettings};
+    use shm_schema::rollout_chunk::{ChunkLayout, carve};
+
+    /// The driver sees what an actor sees: over one environment's first steps, the sampled
+    /// driver and the collector compute the same log-probabilities for the same world.
+    #[test]
+    fn the_driver_computes_the_collectors_policy() {
+        let config = sim::SimConfig::default();
+        let settings = CollectorSettings {
+            config: config.clone(),
+            envs: 1,
+            steps: 30,
+            max_episodes: 2,
+            seed: 5,
+            sim_threads: 1,
+            per_agent_policies: false,
+        };
+        let mut collector = Collector::new(&settings, 3).unwrap();
+        let dims = collector.dims();
+        let bytes = ChunkLayout::of(&dims).unwrap().bytes;
+        let mut buffer = vec![0u64; bytes / 8 + 16];
+        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
+        let skip = all.as_ptr().align_offset(shm_schema::ALIGNMENT);
+        let mut chunk = carve(&mut all[skip..skip + bytes], &dims).unwrap();
+        collector.fill(&mut chunk).unwrap();
+
+        // The same network and the same episode, replayed with the collector's actions.
+        let params = Arc::new(WorldParams::new(config).unwrap());
+        let net = ActorCritic::for_scenario(&params, false, 3).unwrap();
+        let mut world = World::new(params, 0, 0).unwrap();
+        world.reset(sim::vec_env::episode_seed(5, 0, 0));
+        let slots = dims.slots as usize;
+        let mut buffers = ObservationBuffers::for_world(&world);
+        buffers.observe(&mut world);
+        let mut state = zero_state(slots, &net.device).unwrap();
+        for t in 0..dims.steps as usize {
+            let obs_chunk = &chunk.obs[t * slots * dims.obs_width as usize..]
+                [..slots * dims.obs_width as usize];
+            assert_eq!(obs_chunk, &buffers.obs[..], "observation at step {t}");
+            let mask = net.masks(&vec![t == 0; slots]).unwrap();
+            let (logits, h) = net
+                .actor_sequence(&net.batch(&buffers.obs, slots).unwrap(), &state, &mask, 1)
+                .unwrap();
+            state = h.detach();
+            let lp = log_softmax(&logits)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let actions = &chunk.actions[t * slots..(t + 1) * slots];
+            for (i, &a) in actions.iter().enumerate() {
+                let expected = chunk.log_probs[t * slots + i];
+                let got = lp[i * dims.actions as usize + a as usize];
+                assert!(
+                    (expected - got).abs() < 1e-5,
+                    "step {t} agent {i}: {got} vs {expected}"
+                );
+            }
+            world.step(&actions[..world.agents()], 0).unwrap();
+            buffers.observe(&mut world);
+        }
+    }
 }
