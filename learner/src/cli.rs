@@ -175,6 +175,9 @@ pub struct RenderArgs {
     /// The GIF to write.
     #[arg(long, default_value = "runs/render/episode.gif")]
     pub output: PathBuf,
+    /// Also a single frame (SVG or PNG by extension) of the episode's last step.
+    #[arg(long)]
+    pub frame: Option<PathBuf>,
     /// Draw every k-th step (default: at most 100 frames); it plays in real time either way.
     #[arg(long)]
     pub render_every: Option<u32>,

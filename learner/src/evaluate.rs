@@ -20,7 +20,7 @@ use std::sync::Arc;
 
 use actors::policy::{ActorCritic, log_softmax, sample_actions, zero_state};
 use sim::controller::ObservationBuffers;
-use sim::render::GifRecorder;
+use sim::render::{GifRecorder, save_frame};
 use sim::world::StepOutcome;
 use sim::{EpisodeStats, World, WorldParams};
 
@@ -234,6 +234,9 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
             }
             Ok(())
         })?;
+    if let Some(frame) = &args.frame {
+        save_frame(&world, frame)?;
+    }
     println!("{}", serde_json::to_string(&stats)?);
     eprintln!("wrote {}", args.output.display());
     Ok(())

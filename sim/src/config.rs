@@ -146,6 +146,13 @@ pub struct RewardConfig {
     /// δ_ij per pair of kinds: a collision is counted when the gap between two bodies (0 when
     /// they overlap) is at most the margin.
     pub margins: CollisionMargins,
+    /// Every agent learns from the team's reward, the mean of r_i over the active agents, rather
+    /// than its own. (default: true — the paper's eq. 3 is one r for the team, its R_avoid a sum
+    /// over all agents, and the MAPPO reference shares rewards in the particle world. With each
+    /// agent paid for its own progress r_navi,i, the one ahead loses by waiting for the others:
+    /// trained that way, the 4-agent team spread across its heading but never along it, and
+    /// E/G stalled at 0.25 for 1 M env steps.)
+    pub shared: bool,
 }
 
 /// Collision margins δ_ij in m, one per pair of kinds of entity.
@@ -307,6 +314,7 @@ impl Default for RewardConfig {
             alpha: 5.0,
             beta: 10.0,
             margins: CollisionMargins::default(),
+            shared: true,
         }
     }
 }

@@ -745,6 +745,20 @@ impl World {
         self.rewards[i]
     }
 
+    /// The reward agent i learns from after the last step: the mean total over the active
+    /// agents when `reward.shared` (the team's), else its own total; 0 for an absent agent.
+    pub fn learning_reward(&self, i: usize) -> f32 {
+        if !self.is_active(i) {
+            return 0.0;
+        }
+        if !self.params.config.reward.shared {
+            return self.rewards[i].total;
+        }
+        let active = (0..self.vehicles.len()).filter(|&j| self.is_active(j));
+        let (sum, n) = active.fold((0.0, 0), |(s, n), j| (s + self.rewards[j].total, n + 1));
+        sum / n as f32
+    }
+
     /// Agent i's collisions in the last step.
     pub fn collisions(&self, i: usize) -> u32 {
         self.collisions[i]

@@ -248,6 +248,38 @@ fn rewards_follow_equations_three_to_five() {
 }
 
 #[test]
+fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
+    let v = |x, y| VehicleState {
+        x,
+        y,
+        theta: 0.0,
+        v: 0.0,
+        steer: 0.0,
+    };
+    for shared in [true, false] {
+        let mut config = SimConfig::default();
+        config.reward.shared = shared;
+        let mut world = World::new(params(config), 0, 1).unwrap();
+        // Agents 0 and 1 collide; agent 2 stops while the others drive: totals differ.
+        world
+            .place(
+                &[v(0.0, 0.0), v(0.1, 0.0), v(0.0, 3.0), v(3.0, 3.0)],
+                &[],
+                [40.0, 0.0],
+            )
+            .unwrap();
+        world.step(&[1, 1, 0, 1], 0).unwrap();
+        let totals: Vec<f32> = (0..4).map(|i| world.reward(i).total).collect();
+        let mean = totals.iter().sum::<f32>() / 4.0;
+        for (i, total) in totals.iter().enumerate() {
+            let expected = if shared { mean } else { *total };
+            assert!((world.learning_reward(i) - expected).abs() < 1e-6, "agent {i}");
+        }
+        assert!(totals[0] != totals[2], "the agents' own rewards differ");
+    }
+}
+
+#[test]
 fn scheduled_disconnection_masks_the_agent_and_switches_the_ideal_formation() {
     let config = SimConfig {
         agents: 5,
