@@ -52,9 +52,9 @@ fn moments(row: &[f32], eps: f32) -> (f32, f32) {
 }
 
 /// The width D of the last dimension, checked against the gain's and bias's.
-fn width(x: &Layout, others: [(&Layout, &str); 2]) -> candle_core::Result<usize> {
+fn width(x: &Layout, others: &[(&Layout, &str)]) -> candle_core::Result<usize> {
     let d = *x.dims().last().unwrap_or(&0);
-    for (layout, what) in others {
+    for &(layout, what) in others {
         if layout.shape().elem_count() != d {
             candle_core::bail!(
                 "layer norm: {what} has {} elements, rows have {d}",
@@ -82,7 +82,7 @@ impl CustomOp3 for Forward {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let d = width(l1, [(l2, "gain"), (l3, "bias")])?;
+        let d = width(l1, &[(l2, "gain"), (l3, "bias")])?;
         let (x, g, b) = (
             elements(s1, l1, "input")?,
             elements(s2, l2, "gain")?,
@@ -132,7 +132,7 @@ impl CustomOp3 for Backward {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let d = width(l1, [(l2, "gain"), (l2, "gain")])?;
+        let d = width(l1, &[(l2, "gain")])?;
         let (x, g, dy) = (
             elements(s1, l1, "input")?,
             elements(s2, l2, "gain")?,

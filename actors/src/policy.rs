@@ -481,6 +481,11 @@ impl ActorCritic {
         })
     }
 
+    /// Critics: 1, or one per slot.
+    pub fn critics(&self) -> usize {
+        self.critics.len()
+    }
+
     /// The actor over `steps` steps of a batch ([`RecurrentNet::sequence`]): logits and states.
     pub fn actor_sequence(
         &self,

@@ -51,6 +51,9 @@ pub struct TrainerState {
     pub rng: rand_pcg::Pcg64Mcg,
     /// Wall-clock seconds of training before this checkpoint (over all resumptions).
     pub wall_s: f64,
+    /// Chunks dropped for staleness and refused by validation, over the run so far.
+    pub chunks_dropped: u64,
+    pub chunks_rejected: u64,
     /// The run's resolved configuration (`config.toml`).
     pub config_toml: String,
 }
@@ -244,12 +247,6 @@ impl Checkpoint {
                 self.path.display()
             );
         }
-        if !self.tensors.keys().any(|k| k.starts_with("adam.")) {
-            bail!(
-                "{} is a policy export without optimizer state: it can be evaluated and rendered; training resumes from a run's checkpoint",
-                self.path.display()
-            );
-        }
         self.load_params(&mappo.net.params)?;
         let names: Vec<String> = mappo.net.params.names().to_vec();
         let dims: Vec<Vec<usize>> = mappo
@@ -352,6 +349,8 @@ mod tests {
             curriculum: Curriculum::new(config.curriculum.clone(), 2),
             rng: rand_pcg::Pcg64Mcg::seed_from_u64(11),
             wall_s: 12.5,
+            chunks_dropped: 1,
+            chunks_rejected: 0,
             config_toml: config.to_toml().unwrap(),
         }
     }

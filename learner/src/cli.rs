@@ -113,7 +113,7 @@ pub struct TrainArgs {
     #[arg(long = "async", conflicts_with = "resume")]
     pub r#async: bool,
     /// One actor and one critic per agent instead of one shared by all (for asymmetric
-    /// formations).
+    /// formations; set `formation.optimal_assignment = false` so each agent keeps its vertex).
     #[arg(long, conflicts_with = "resume")]
     pub per_agent_policies: bool,
     /// A checkpoint every this many iterations (and at the end).

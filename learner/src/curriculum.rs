@@ -81,7 +81,26 @@ impl CurriculumPlan {
         Ok(CurriculumPlan::Fixed(schedule))
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the plan against a scenario with `levels` curriculum levels (its densities).
+    pub fn validate(&self, levels: usize) -> Result<(), String> {
+        let top = levels.min(MAX_LEVEL + 1).saturating_sub(1);
+        let fits = |level: usize, field: &str| {
+            if level > top {
+                Err(format!(
+                    "curriculum {field} = {level}: the scenario's levels are 0–{top} (curriculum.densities)"
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        match self {
+            CurriculumPlan::Adaptive(r) => fits(r.max_level, "max_level")?,
+            CurriculumPlan::Fixed(s) => {
+                for (level, _) in s {
+                    fits(*level, "level")?;
+                }
+            }
+        }
         match self {
             CurriculumPlan::Adaptive(r) => {
                 if !(r.epsilon.is_finite()) {
@@ -137,7 +156,7 @@ pub struct Transition {
 pub struct Curriculum {
     pub plan: CurriculumPlan,
     pub level: usize,
-    /// Env steps spent at the current level.
+    /// Env steps spent at the current level (fixed plan: in the current stage).
     pub steps_at_level: u64,
     /// Env steps at each level so far (index = level).
     pub steps_per_level: Vec<u64>,
@@ -183,6 +202,8 @@ impl Curriculum {
                 let (_, budget) = schedule[self.stage];
                 if self.steps_at_level >= budget && self.stage + 1 < schedule.len() {
                     self.stage += 1;
+                    // A stage's budget counts from its own start, even at an unchanged level.
+                    self.steps_at_level = 0;
                     Some(schedule[self.stage].0)
                 } else {
                     None
@@ -247,6 +268,32 @@ mod tests {
                 .unwrap_err()
                 .contains("`lots`")
         );
+    }
+
+    #[test]
+    fn a_plan_beyond_the_scenarios_levels_is_refused_by_name() {
+        let fixed = CurriculumPlan::Fixed(vec![(0, 10), (4, 10)]);
+        assert!(fixed.validate(5).is_ok());
+        let err = fixed.validate(3).unwrap_err();
+        assert!(err.contains("level = 4") && err.contains("0–2"), "{err}");
+        let err = CurriculumPlan::default().validate(2).unwrap_err();
+        assert!(err.contains("max_level = 4"), "{err}");
+    }
+
+    #[test]
+    fn a_stage_at_an_unchanged_level_gets_its_own_budget() {
+        let mut sut = Curriculum::new(CurriculumPlan::parse("1:100,1:100,2:1").unwrap(), 0);
+        assert_eq!(
+            sut.observe(100, None, 100, 1),
+            None,
+            "same level: no transition"
+        );
+        assert_eq!(
+            sut.observe(50, None, 150, 2),
+            None,
+            "the second stage has 100 steps"
+        );
+        assert_eq!(sut.observe(50, None, 200, 3).map(|t| t.to), Some(2));
     }
 
     #[test]

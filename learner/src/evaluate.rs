@@ -5,8 +5,8 @@
 //! training device). Actions are sampled from the policy, seeded, as in training; `--greedy`
 //! takes the most probable instead (the MAPPO reference's evaluation). Sampling is the default
 //! because a policy over a handful of discrete (speed, turn) actions steers finely by mixing
-//! them: the 4-agent policy of docs/RESULTS.md holds E/G 0.24 sampled and 1.36 greedy over the
-//! same 40 episodes, its greedy agents drifting apart on the one action each prefers.
+//! them: run d of docs/RESULTS.md held E/G 0.24 sampled and 1.36 greedy over the same 40
+//! episodes, its greedy agents drifting apart on the one action each prefers.
 //!
 //! Episode k of a run with seed S is `World::reset(S + k)`, the same episode `relform sim --seed
 //! S` shows under another controller.

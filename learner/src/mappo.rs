@@ -178,7 +178,9 @@ impl MappoConfig {
 /// Why an update was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum UpdateError {
-    #[error("iteration {iteration}: {tensor} is not finite ({detail}); the update is refused")]
+    #[error(
+        "iteration {iteration}: {tensor} is not finite ({detail}); training stops without checkpointing this update"
+    )]
     NotFinite {
         iteration: u64,
         tensor: &'static str,
@@ -378,9 +380,23 @@ impl Mappo {
                 }
             }
         }
-        let explained_variance = 1.0 - variance(&active_residuals) / variance(&active_targets);
-        self.normalizer
-            .update(&active_targets, &Self::value_heads(&self.net.params))?;
+        // 0 when the targets do not vary (nothing to explain), so the metric stays a number.
+        let target_variance = variance(&active_targets);
+        let explained_variance = if target_variance > 0.0 {
+            1.0 - variance(&active_residuals) / target_variance
+        } else {
+            0.0
+        };
+        let heads = Self::value_heads(&self.net.params);
+        if heads.len() != self.net.critics() {
+            return Err(candle_core::Error::Msg(format!(
+                "found {} value heads for {} critics",
+                heads.len(),
+                self.net.critics()
+            ))
+            .into());
+        }
+        self.normalizer.update(&active_targets, &heads)?;
 
         // Advantages normalized over active samples only.
         let active_adv: Vec<f32> = advantages

@@ -89,25 +89,31 @@ pub struct MetricsWriter {
 
 impl MetricsWriter {
     /// Opens `path` for appending, first dropping every line after iteration `keep_through`
-    /// (those of an interrupted run past its last checkpoint, which the resumed run redoes).
+    /// (those of an interrupted run past its last checkpoint, which the resumed run redoes). The
+    /// shortened file replaces the old one atomically; a line that does not parse (the torn last
+    /// line of a killed run) is dropped and counted in the log.
     pub fn open(path: &Path, keep_through: u64) -> anyhow::Result<Self> {
-        let kept: Vec<String> = match std::fs::File::open(path) {
-            Ok(f) => std::io::BufReader::new(f)
-                .lines()
-                .map_while(Result::ok)
-                .filter(|line| {
-                    serde_json::from_str::<IterationMetrics>(line)
-                        .is_ok_and(|m| m.iteration <= keep_through)
-                })
-                .collect(),
-            Err(_) => Vec::new(),
-        };
-        let mut file = std::io::BufWriter::new(std::fs::File::create(path)?);
-        for line in kept {
-            writeln!(file, "{line}")?;
+        let (mut kept, mut torn) = (String::new(), 0);
+        if let Ok(f) = std::fs::File::open(path) {
+            for line in std::io::BufReader::new(f).lines().map_while(Result::ok) {
+                match serde_json::from_str::<IterationMetrics>(&line) {
+                    Ok(m) if m.iteration <= keep_through => {
+                        kept.push_str(&line);
+                        kept.push('\n');
+                    }
+                    Ok(_) => {}
+                    Err(_) => torn += 1,
+                }
+            }
         }
-        file.flush()?;
-        Ok(MetricsWriter { file })
+        if torn > 0 {
+            tracing::warn!(lines = torn, path = %path.display(), "dropped unreadable metrics lines");
+        }
+        crate::checkpoint::write_atomically(path, kept.as_bytes())?;
+        let file = std::fs::OpenOptions::new().append(true).open(path)?;
+        Ok(MetricsWriter {
+            file: std::io::BufWriter::new(file),
+        })
     }
 
     pub fn write(&mut self, m: &IterationMetrics) -> anyhow::Result<()> {

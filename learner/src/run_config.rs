@@ -116,7 +116,9 @@ impl RunConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
         self.sim.validate()?;
         self.rollout.validate().map_err(anyhow::Error::msg)?;
-        self.curriculum.validate().map_err(anyhow::Error::msg)?;
+        self.curriculum
+            .validate(self.sim.curriculum.densities.len())
+            .map_err(anyhow::Error::msg)?;
         self.mappo
             .validate(self.rollout.chunk_steps)
             .map_err(anyhow::Error::msg)?;

@@ -17,7 +17,7 @@ use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -28,7 +28,7 @@ use shm_schema::rollout_chunk::{ChunkDims, EpisodeRecord};
 
 use crate::checkpoint::{self, Checkpoint, TrainerState};
 use crate::cli::{ActorLaunch, TrainArgs};
-use crate::curriculum::{Curriculum, CurriculumPlan};
+use crate::curriculum::{Curriculum, CurriculumPlan, MAX_LEVEL};
 use crate::mappo::{Mappo, MappoConfig};
 use crate::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
 use crate::run_config::{RolloutConfig, RolloutMode, RunConfig, TrainFile};
@@ -54,7 +54,13 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             if let Some(total) = args.total_env_steps {
                 config.total_env_steps = total;
             }
-            (config, Some(ckpt), dir.clone())
+            // A run directory, or the checkpoint file inside one.
+            let run_dir = if dir.is_file() {
+                dir.parent().unwrap_or(Path::new(".")).to_path_buf()
+            } else {
+                dir.clone()
+            };
+            (config, Some(ckpt), run_dir)
         }
         None => {
             let run_dir = args.run_dir.clone();
@@ -135,6 +141,9 @@ struct Trainer {
     agent_steps: u64,
     version: u64,
     wall_before: f64,
+    /// Chunks dropped and refused by the transports of earlier sessions of this run.
+    chunks_dropped_before: u64,
+    chunks_rejected_before: u64,
     metrics: MetricsWriter,
     progress: ProgressBar,
     interrupted: Arc<AtomicBool>,
@@ -158,6 +167,8 @@ impl Trainer {
             agent_steps: 0,
             version: 0,
             wall_before: 0.0,
+            chunks_dropped_before: 0,
+            chunks_rejected_before: 0,
             metrics: MetricsWriter::open(
                 &run_dir.join("metrics.jsonl"),
                 resumed.as_ref().map_or(0, |c| c.state.iteration),
@@ -175,6 +186,16 @@ impl Trainer {
         };
         if let Some(ckpt) = resumed {
             let s = ckpt.state;
+            let levels = trainer.config.sim.curriculum.densities.len();
+            if s.curriculum.level >= levels || s.curriculum.steps_per_level.len() != MAX_LEVEL + 1 {
+                bail!(
+                    "checkpoint {}: its curriculum state (level {}) does not fit the run's {levels} levels",
+                    ckpt.path.display(),
+                    s.curriculum.level
+                );
+            }
+            trainer.chunks_dropped_before = s.chunks_dropped;
+            trainer.chunks_rejected_before = s.chunks_rejected;
             trainer.curriculum = s.curriculum;
             trainer.rng = s.rng;
             trainer.iteration = s.iteration;
@@ -349,15 +370,15 @@ impl Trainer {
                     popart_mean: update.popart_mean,
                     popart_std: update.popart_std,
                     policy_lag: (self.version - 1).saturating_sub(oldest),
-                    chunks_dropped: stats.dropped_stale,
-                    chunks_rejected: stats.rejected,
+                    chunks_dropped: self.chunks_dropped_before + stats.dropped_stale,
+                    chunks_rejected: self.chunks_rejected_before + stats.rejected,
                     collect_s,
                     update_s,
                 };
                 self.metrics.write(&m)?;
                 self.report(&m);
                 if self.iteration.is_multiple_of(self.config.checkpoint_every) {
-                    self.checkpoint(wall_s)?;
+                    self.checkpoint(wall_s, &transport)?;
                 }
             }
             Ok(())
@@ -366,7 +387,7 @@ impl Trainer {
         self.progress.finish_and_clear();
         match outcome {
             Ok(()) => {
-                self.checkpoint(wall_s)?;
+                self.checkpoint(wall_s, &transport)?;
                 transport.shutdown(SHUTDOWN_GRACE)?;
                 let why = if self.interrupted.load(Ordering::SeqCst) {
                     "interrupted"
@@ -415,7 +436,8 @@ impl Trainer {
         );
     }
 
-    fn checkpoint(&self, wall_s: f64) -> anyhow::Result<()> {
+    fn checkpoint(&self, wall_s: f64, transport: &Transport) -> anyhow::Result<()> {
+        let stats = transport.stats();
         let state = TrainerState {
             format: checkpoint::FORMAT,
             iteration: self.iteration,
@@ -429,6 +451,8 @@ impl Trainer {
             curriculum: self.curriculum.clone(),
             rng: self.rng.clone(),
             wall_s,
+            chunks_dropped: self.chunks_dropped_before + stats.dropped_stale,
+            chunks_rejected: self.chunks_rejected_before + stats.rejected,
             config_toml: self.config.to_toml()?,
         };
         checkpoint::save(

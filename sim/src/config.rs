@@ -109,8 +109,8 @@ pub struct FormationConfig {
     /// Minimize E over the assignment of agents to slots (exact, over all permutations; at most
     /// 8 agents). (default: true — agents that share one policy and see only relative
     /// information cannot tell which vertex is theirs, so which one takes which must not
-    /// matter: with agent i bound to slot i, a parameter-shared MAPPO policy plateaued at
-    /// E/G ≈ 0.7 where the free assignment reached 0.27 at the same 64 k env steps. False binds
+    /// matter: with agent i bound to slot i, a parameter-shared MAPPO policy held E/G 0.79 where
+    /// the free assignment reached 0.29 at the same 64 k env steps (docs/RESULTS.md). False binds
     /// agent i to slot i, for separated per-agent policies and asymmetric formations.)
     pub optimal_assignment: bool,
 }

@@ -273,7 +273,10 @@ fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
         let mean = totals.iter().sum::<f32>() / 4.0;
         for (i, total) in totals.iter().enumerate() {
             let expected = if shared { mean } else { *total };
-            assert!((world.learning_reward(i) - expected).abs() < 1e-6, "agent {i}");
+            assert!(
+                (world.learning_reward(i) - expected).abs() < 1e-6,
+                "agent {i}"
+            );
         }
         assert!(totals[0] != totals[2], "the agents' own rewards differ");
     }

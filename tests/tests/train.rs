@@ -388,3 +388,34 @@ fn ctrl_c_checkpoints_and_stops_the_actors() {
     let ckpt = learner::checkpoint::Checkpoint::load(&run).expect("a checkpoint on Ctrl-C");
     assert_eq!(ckpt.state.iteration, metrics(&run).len() as u64);
 }
+
+#[test]
+fn async_actors_keep_the_policy_lag_at_most_one() {
+    let dir = scratch("async");
+    let (scenario, training) = write_configs(&dir);
+    let run = dir.join("run");
+    ok(&relform()
+        .args([
+            "train",
+            "--no-progress",
+            "--async",
+            "--actors",
+            "2",
+            "--total-env-steps",
+            "16k",
+        ])
+        .arg("--config")
+        .arg(&scenario)
+        .arg("--train-config")
+        .arg(&training)
+        .arg("--run-dir")
+        .arg(&run)
+        .output()
+        .unwrap());
+    let lines = metrics(&run);
+    // Two actors of 800 env steps a chunk: 1600 an iteration.
+    assert_eq!(lines.len(), 10);
+    for m in &lines {
+        assert!(m["policy_lag"].as_u64().unwrap() <= 1, "{m}");
+    }
+}
