@@ -51,8 +51,11 @@ pub struct TrainerState {
     pub rng: rand_pcg::Pcg64Mcg,
     /// Wall-clock seconds of training before this checkpoint (over all resumptions).
     pub wall_s: f64,
-    /// Chunks dropped for staleness and refused by validation, over the run so far.
+    /// Chunks dropped for staleness and refused by validation, over the run so far (absent,
+    /// and so 0, in checkpoints written before relform counted them across resumptions).
+    #[serde(default)]
     pub chunks_dropped: u64,
+    #[serde(default)]
     pub chunks_rejected: u64,
     /// The run's resolved configuration (`config.toml`).
     pub config_toml: String,

@@ -16,6 +16,7 @@
 //! history 1 and latest-only for weights and control, so an actor that starts late, or is
 //! respawned, gets the newest.
 
+use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
@@ -403,9 +404,12 @@ impl Transport {
             if last_progress.elapsed() > timeout {
                 return Err(TransportError::Timeout(timeout, count - samples.len()));
             }
-            self.ready
-                .timed_wait(|_| {}, LIVENESS_POLL)
-                .map_err(ipc("waiting for rollouts"))?;
+            // A signal (Ctrl-C, which the trainer turns into a checkpoint) ends the wait early;
+            // that is a wake-up like any other, not a failure of the transport.
+            match self.ready.timed_wait(|_| {}, LIVENESS_POLL) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(ipc("waiting for rollouts")(e)),
+            }
             self.check_actors()?;
             self.serve_late_subscribers()?;
         }
