@@ -227,7 +227,7 @@ where
 {
     init_logging();
     let cli = Cli::parse_from(args);
-    match cli.command {
+    let result = match cli.command {
         Command::Train(args) => train::run(&args),
         Command::Eval(args) => evaluate::eval(&args),
         Command::Render(args) => evaluate::render(&args),
@@ -244,7 +244,10 @@ where
         Command::Bench(BenchCommand::Transport(args)) => bench::transport(&args),
         Command::Bench(BenchCommand::TransportProducer(args)) => bench::producer(&args),
         Command::Actor(args) => Ok(actors::actor::run(&args.settings()?)?),
-    }
+    };
+    // The last iceoryx2 process of a run leaves /dev/shm as it found it.
+    crate::transport::remove_idle_iceoryx2_files();
+    result
 }
 
 /// Logs to stderr, filtered by `RELFORM_LOG` (e.g. `RELFORM_LOG=debug`; default: info).

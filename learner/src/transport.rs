@@ -152,6 +152,39 @@ impl Batch {
     }
 }
 
+/// Where iceoryx2 keeps its shared-memory files on Linux.
+const SHM_DIR: &str = "/dev/shm";
+
+/// Removes iceoryx2's global management files from `/dev/shm` when no iceoryx2 node exists on
+/// the machine, alive or dead; returns how many it removed.
+///
+/// iceoryx2 creates them with the first node and never removes them (they are shared by every
+/// iceoryx2 process, and deleting them under a live node would break it), so each run would
+/// otherwise leave one behind. With no node listed nothing uses them, and the next node simply
+/// creates them again. Call it at start-up and after the last node of a process is gone.
+pub fn remove_idle_iceoryx2_files() -> usize {
+    let mut nodes = 0usize;
+    let listed = Node::<ipc::Service>::list(Config::global_config(), |_| {
+        nodes += 1;
+        CallbackProgression::Continue
+    });
+    if listed.is_err() || nodes > 0 {
+        return 0;
+    }
+    let prefix = Config::global_config().global.prefix.to_string();
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
+        return 0;
+    };
+    entries
+        .filter_map(Result::ok)
+        .filter(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with(&prefix) && name.ends_with(".global_mgmt")
+        })
+        .filter(|e| std::fs::remove_file(e.path()).is_ok())
+        .count()
+}
+
 /// The running transport: services, actor processes, counters.
 pub struct Transport {
     settings: TransportSettings,
@@ -173,6 +206,7 @@ impl Transport {
     pub fn start(settings: TransportSettings) -> Result<Self, TransportError> {
         // iceoryx2 warns on every start that it runs on its default configuration; that is intended.
         iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+        remove_idle_iceoryx2_files();
         let node = NodeBuilder::new()
             .create::<ipc::Service>()
             .map_err(ipc("creating the learner node"))?;
@@ -539,7 +573,7 @@ impl Transport {
     }
 
     /// Tells the actors to stop, waits for them (killing any that do not stop within `grace`),
-    /// and removes the run's services.
+    /// and removes the run's services (and iceoryx2's global files when nothing else uses them).
     pub fn shutdown(mut self, grace: Duration) -> Result<(), TransportError> {
         let level = self.last_control.level;
         let mode = self
@@ -555,6 +589,9 @@ impl Transport {
                 std::thread::sleep(Duration::from_millis(5));
             }
         }
+        // The node goes with `self`; if it was the machine's last, its files go too.
+        drop(self);
+        remove_idle_iceoryx2_files();
         Ok(())
     }
 }
