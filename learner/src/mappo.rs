@@ -473,7 +473,6 @@ impl Mappo {
             .map(|m| m.iter().map(|&x| x as f32).collect())
             .collect();
         let active_f = owned(&active_f);
-        let active_count = active_f.iter().sum::<f32>().max(1.0);
         Ok(Batch {
             device: device.clone(),
             slots: d.slots as usize,
@@ -494,7 +493,6 @@ impl Mappo {
             advantages: column(owned(&advantages))?,
             masks: column(owned(&masks))?,
             active: column(active_f)?,
-            active_count,
             actor_h0: Tensor::from_vec(actor_h0, (sequences, hidden), &device)?,
             critic_h0: Tensor::from_vec(critic_h0, (sequences, hidden), &device)?,
         })
@@ -656,7 +654,6 @@ struct Batch {
     advantages: Tensor,
     masks: Tensor,
     active: Tensor,
-    active_count: f32,
     actor_h0: Tensor,
     critic_h0: Tensor,
 }
@@ -686,49 +683,44 @@ impl Batch {
         targets: &Tensor,
         old_values: &Tensor,
     ) -> candle_core::Result<Minibatch> {
-        if group.len() == self.sequences {
-            return Ok(Minibatch {
-                steps: self.steps,
-                obs: self.obs.clone(),
-                shared_obs: self.shared_obs.clone(),
-                actions: self.actions.clone(),
-                old_log_probs: self.old_log_probs.clone(),
-                old_values: old_values.clone(),
-                targets: targets.clone(),
-                advantages: self.advantages.clone(),
-                masks: self.masks.clone(),
-                active: self.active.clone(),
-                active_count: self.active_count,
-                actor_h0: self.actor_h0.clone(),
-                critic_h0: self.critic_h0.clone(),
-            });
-        }
-        let rows: Vec<u32> = (0..self.steps)
-            .flat_map(|t| group.iter().map(move |&s| (t * self.sequences + s) as u32))
-            .collect();
-        let rows = Tensor::from_vec(rows, group.len() * self.steps, &self.device)?;
-        let seqs = Tensor::from_vec(
-            group.iter().map(|&s| s as u32).collect::<Vec<_>>(),
-            group.len(),
-            &self.device,
-        )?;
-        let pick = |t: &Tensor| t.index_select(&rows, 0);
-        let active = pick(&self.active)?;
+        // Row indices of the group's sequences, at every step and at the start; none when the
+        // group is the whole batch, which is then shared, not copied.
+        let (rows, starts) = if group.len() == self.sequences {
+            (None, None)
+        } else {
+            let rows: Vec<u32> = (0..self.steps)
+                .flat_map(|t| group.iter().map(move |&s| (t * self.sequences + s) as u32))
+                .collect();
+            let starts: Vec<u32> = group.iter().map(|&s| s as u32).collect();
+            (
+                Some(Tensor::from_vec(
+                    rows,
+                    group.len() * self.steps,
+                    &self.device,
+                )?),
+                Some(Tensor::from_vec(starts, group.len(), &self.device)?),
+            )
+        };
+        let pick = |t: &Tensor, by: &Option<Tensor>| match by {
+            None => Ok(t.clone()),
+            Some(index) => t.index_select(index, 0),
+        };
+        let active = pick(&self.active, &rows)?;
         let active_count = active.sum_all()?.to_scalar::<f32>()?.max(1.0);
         Ok(Minibatch {
             steps: self.steps,
-            obs: pick(&self.obs)?,
-            shared_obs: pick(&self.shared_obs)?,
-            actions: pick(&self.actions)?,
-            old_log_probs: pick(&self.old_log_probs)?,
-            old_values: pick(old_values)?,
-            targets: pick(targets)?,
-            advantages: pick(&self.advantages)?,
-            masks: pick(&self.masks)?,
+            obs: pick(&self.obs, &rows)?,
+            shared_obs: pick(&self.shared_obs, &rows)?,
+            actions: pick(&self.actions, &rows)?,
+            old_log_probs: pick(&self.old_log_probs, &rows)?,
+            old_values: pick(old_values, &rows)?,
+            targets: pick(targets, &rows)?,
+            advantages: pick(&self.advantages, &rows)?,
+            masks: pick(&self.masks, &rows)?,
             active,
             active_count,
-            actor_h0: self.actor_h0.index_select(&seqs, 0)?,
-            critic_h0: self.critic_h0.index_select(&seqs, 0)?,
+            actor_h0: pick(&self.actor_h0, &starts)?,
+            critic_h0: pick(&self.critic_h0, &starts)?,
         })
     }
 }
