@@ -358,6 +358,16 @@ mod tests {
         }
     }
 
+    /// A fresh network and optimizers saved as a run's checkpoint in a new directory.
+    fn saved_run(sim: &sim::SimConfig, name: &str) -> (Mappo, PathBuf) {
+        let saved = mappo(sim, 1);
+        let dir = temp_dir(name);
+        let optimizers = Some((&saved.actor_adam, &saved.critic_adam));
+        let state = state(&run_config(sim.clone()), &saved);
+        save(&dir.join(FILE_NAME), &saved.net, optimizers, &state).unwrap();
+        (saved, dir)
+    }
+
     fn temp_dir(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("relform-ckpt-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -449,17 +459,7 @@ mod tests {
     #[test]
     fn a_checkpoint_of_another_network_shape_is_refused_naming_the_tensor() {
         let sim = sim::SimConfig::default();
-        let config = run_config(sim.clone());
-        let saved = mappo(&sim, 1);
-        let dir = temp_dir("mismatch");
-        let optimizers = Some((&saved.actor_adam, &saved.critic_adam));
-        save(
-            &dir.join(FILE_NAME),
-            &saved.net,
-            optimizers,
-            &state(&config, &saved),
-        )
-        .unwrap();
+        let (_, dir) = saved_run(&sim, "mismatch");
         let mut other_sim = sim.clone();
         other_sim.agents = 5;
         let err = Checkpoint::load(&dir)
@@ -477,17 +477,7 @@ mod tests {
     #[test]
     fn a_policy_export_evaluates_but_does_not_resume() {
         let sim = sim::SimConfig::default();
-        let config = run_config(sim.clone());
-        let saved = mappo(&sim, 1);
-        let dir = temp_dir("export");
-        let optimizers = Some((&saved.actor_adam, &saved.critic_adam));
-        save(
-            &dir.join(FILE_NAME),
-            &saved.net,
-            optimizers,
-            &state(&config, &saved),
-        )
-        .unwrap();
+        let (saved, dir) = saved_run(&sim, "export");
         let model = dir.join("model.safetensors");
         export(&dir, &model).unwrap();
         let (run_bytes, model_bytes) = (

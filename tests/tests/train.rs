@@ -44,6 +44,20 @@ fn write_configs(dir: &Path) -> (PathBuf, PathBuf) {
     (scenario, training)
 }
 
+/// `--config SCENARIO --train-config TRAINING --run-dir RUN`.
+fn run_files(scenario: &Path, training: &Path, run: &Path) -> Vec<std::ffi::OsString> {
+    let mut args = Vec::new();
+    for (flag, path) in [
+        ("--config", scenario),
+        ("--train-config", training),
+        ("--run-dir", run),
+    ] {
+        args.push(flag.into());
+        args.push(path.as_os_str().to_owned());
+    }
+    args
+}
+
 fn metrics(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap_or_default()
@@ -83,12 +97,7 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
             "--curriculum",
             "0:1M",
         ])
-        .arg("--config")
-        .arg(&scenario)
-        .arg("--train-config")
-        .arg(&training)
-        .arg("--run-dir")
-        .arg(&run)
+        .args(run_files(&scenario, &training, &run))
         .output()
         .unwrap());
 
@@ -192,12 +201,7 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
             "0:4k,1:1M",
         ])
         .args(["--total-env-steps", "1M"])
-        .arg("--config")
-        .arg(&scenario)
-        .arg("--train-config")
-        .arg(&training)
-        .arg("--run-dir")
-        .arg(&run)
+        .args(run_files(&scenario, &training, &run))
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -354,12 +358,7 @@ fn ctrl_c_checkpoints_and_stops_the_actors() {
             "--total-env-steps",
             "1M",
         ])
-        .arg("--config")
-        .arg(&scenario)
-        .arg("--train-config")
-        .arg(&training)
-        .arg("--run-dir")
-        .arg(&run)
+        .args(run_files(&scenario, &training, &run))
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -404,12 +403,7 @@ fn async_actors_keep_the_policy_lag_at_most_one() {
             "--total-env-steps",
             "16k",
         ])
-        .arg("--config")
-        .arg(&scenario)
-        .arg("--train-config")
-        .arg(&training)
-        .arg("--run-dir")
-        .arg(&run)
+        .args(run_files(&scenario, &training, &run))
         .output()
         .unwrap());
     let lines = metrics(&run);
