@@ -214,6 +214,9 @@ enum BenchCommand {
     /// Rollout-chunk throughput, iceoryx2 zero-copy against a Unix socket, and an actor's share
     /// of time in transport.
     Transport(bench::TransportBenchArgs),
+    /// End-to-end training env-steps/s and the learner's agent-samples/s, from real
+    /// `relform train` runs at the paper's update settings.
+    Train(bench::TrainBenchArgs),
     /// A producer process of `bench transport` (started by it, not by hand).
     #[command(hide = true)]
     TransportProducer(bench::ProducerArgs),
@@ -242,6 +245,7 @@ where
         Command::Sim(args) => simulate::run(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
         Command::Bench(BenchCommand::Transport(args)) => bench::transport(&args),
+        Command::Bench(BenchCommand::Train(args)) => bench::train(&args),
         Command::Bench(BenchCommand::TransportProducer(args)) => bench::producer(&args),
         Command::Actor(args) => Ok(actors::actor::run(&args.settings()?)?),
     };

@@ -23,6 +23,7 @@ use candle_core::{D, DType, Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
+use std::time::Instant;
 
 use actors::policy::{ActorCritic, log_softmax};
 use shm_schema::rollout_chunk::ChunkView;
@@ -207,6 +208,34 @@ pub struct UpdateStats {
     pub popart_std: f64,
     /// Agent samples (active or not) in the batch.
     pub samples: usize,
+    /// Full passes over the batch (epochs; each pass covers every minibatch once).
+    pub passes: usize,
+    pub timing: UpdateTiming,
+}
+
+/// Where an update's time went, in seconds: the profile of `docs/BENCHMARKS.md`. candle runs
+/// on the CPU synchronously, so a clock around each phase measures it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct UpdateTiming {
+    /// GAE, the value normalizer's update and advantage normalization.
+    pub gae_s: f64,
+    /// Time-major sequence layouts and the recomputed GRU start states (a forward pass of both
+    /// networks over the batch, without gradients).
+    pub sequences_s: f64,
+    /// Actor and critic forward passes and the losses, all epochs.
+    pub forward_s: f64,
+    /// Backpropagation, all epochs.
+    pub backward_s: f64,
+    /// Gradient norms, clipping and Adam, all epochs.
+    pub optimizer_s: f64,
+}
+
+impl UpdateTiming {
+    /// Seconds of the epochs' passes: forward, backward and optimizer.
+    pub fn passes_s(&self) -> f64 {
+        self.forward_s + self.backward_s + self.optimizer_s
+    }
 }
 
 /// The learner's side of training: networks, optimizers, value normalizer.
@@ -256,11 +285,13 @@ impl Mappo {
         rng: &mut Pcg64Mcg,
         iteration: u64,
     ) -> Result<UpdateStats, UpdateError> {
-        let batch = self.prepare(chunks, iteration)?;
+        let mut timing = UpdateTiming::default();
+        let batch = self.prepare(chunks, iteration, &mut timing)?;
         let c = self.config.clone();
         let mut stats = UpdateStats {
             explained_variance: batch.explained_variance,
             samples: batch.samples,
+            passes: c.epochs,
             ..UpdateStats::default()
         };
         let (mean, std) = self.normalizer.stats();
@@ -285,7 +316,7 @@ impl Mappo {
                     .flat_map(|&e| e * slots..(e + 1) * slots)
                     .collect();
                 let mb = batch.select(&group, &targets, &old_values)?;
-                let pass = self.minibatch_step(&mb, iteration)?;
+                let pass = self.minibatch_step(&mb, iteration, &mut timing)?;
                 stats.policy_loss += pass.policy_loss;
                 stats.value_loss += pass.value_loss;
                 stats.entropy += pass.entropy;
@@ -304,11 +335,18 @@ impl Mappo {
         stats.clip_fraction /= n;
         stats.grad_norm_actor /= n;
         stats.grad_norm_critic /= n;
+        stats.timing = timing;
         Ok(stats)
     }
 
     /// Steps 1–3: advantages, normalizer update, sequences with their start states.
-    fn prepare(&mut self, chunks: &[ChunkView<'_>], iteration: u64) -> Result<Batch, UpdateError> {
+    fn prepare(
+        &mut self,
+        chunks: &[ChunkView<'_>],
+        iteration: u64,
+        timing: &mut UpdateTiming,
+    ) -> Result<Batch, UpdateError> {
+        let started = Instant::now();
         let c = &self.config;
         let device = self.net.device.clone();
         let d = chunks[0].header.dims;
@@ -414,6 +452,9 @@ impl Mappo {
             *a = ((*a as f64 - adv_mean) / (adv_std + 1e-5)) as f32;
         }
 
+        timing.gae_s += started.elapsed().as_secs_f64();
+        let started = Instant::now();
+
         // Start states of every sequence: the stored one at step 0, recomputed at kL.
         let mut actor_h0 = Vec::with_capacity(sequences * hidden);
         let mut critic_h0 = Vec::with_capacity(sequences * hidden);
@@ -473,7 +514,7 @@ impl Mappo {
             .map(|m| m.iter().map(|&x| x as f32).collect())
             .collect();
         let active_f = owned(&active_f);
-        Ok(Batch {
+        let batch = Batch {
             device: device.clone(),
             slots: d.slots as usize,
             steps: len,
@@ -495,11 +536,19 @@ impl Mappo {
             active: column(active_f)?,
             actor_h0: Tensor::from_vec(actor_h0, (sequences, hidden), &device)?,
             critic_h0: Tensor::from_vec(critic_h0, (sequences, hidden), &device)?,
-        })
+        };
+        timing.sequences_s += started.elapsed().as_secs_f64();
+        Ok(batch)
     }
 
     /// Steps 4–5 on one minibatch.
-    fn minibatch_step(&mut self, mb: &Minibatch, iteration: u64) -> Result<Pass, UpdateError> {
+    fn minibatch_step(
+        &mut self,
+        mb: &Minibatch,
+        iteration: u64,
+        timing: &mut UpdateTiming,
+    ) -> Result<Pass, UpdateError> {
+        let started = Instant::now();
         let c = &self.config;
         let (eps, active, n) = (c.clip as f64, &mb.active, mb.active_count as f64);
         let masked_mean =
@@ -543,7 +592,15 @@ impl Mappo {
                 return Err(not_finite(iteration, tensor, &x.to_string()));
             }
         }
+        // Diagnostics: the k3 estimator of KL(π_old ‖ π) (Schulman 2020), the clipped share.
+        let approx_kl = scalar(&masked_mean(&((&ratio - 1.0)? - &log_ratio)?)?)?;
+        let outside = ((&ratio - 1.0)?.abs()?.gt(eps)?.to_dtype(DType::F32))?;
+        let clip_fraction = scalar(&masked_mean(&outside)?)?;
+        timing.forward_s += started.elapsed().as_secs_f64();
+        let started = Instant::now();
         let grads = loss.backward()?;
+        timing.backward_s += started.elapsed().as_secs_f64();
+        let started = Instant::now();
         let norm_actor = gradient_norm(&grads, &self.actor_vars)?;
         let norm_critic = gradient_norm(&grads, &self.critic_vars)?;
         for (tensor, x) in [
@@ -558,16 +615,13 @@ impl Mappo {
             .step(&grads, clip_factor(norm_actor, c.max_grad_norm))?;
         self.critic_adam
             .step(&grads, clip_factor(norm_critic, c.max_grad_norm))?;
-
-        // Diagnostics: the k3 estimator of KL(π_old ‖ π) (Schulman 2020), the clipped share.
-        let approx_kl = masked_mean(&((&ratio - 1.0)? - &log_ratio)?)?;
-        let outside = ((&ratio - 1.0)?.abs()?.gt(eps)?.to_dtype(DType::F32))?;
+        timing.optimizer_s += started.elapsed().as_secs_f64();
         Ok(Pass {
             policy_loss: pl,
             value_loss: vl,
             entropy: ent,
-            approx_kl: scalar(&approx_kl)?,
-            clip_fraction: scalar(&masked_mean(&outside)?)?,
+            approx_kl,
+            clip_fraction,
             grad_norm_actor: norm_actor,
             grad_norm_critic: norm_critic,
         })

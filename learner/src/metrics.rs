@@ -7,6 +7,8 @@ use std::path::Path;
 
 use shm_schema::rollout_chunk::EpisodeRecord;
 
+use crate::mappo::UpdateTiming;
+
 /// Means over the episodes that finished in one iteration (all `None` when none did).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMetrics {
@@ -80,6 +82,13 @@ pub struct IterationMetrics {
     /// Seconds of this iteration spent waiting for chunks, and in the update.
     pub collect_s: f64,
     pub update_s: f64,
+    /// Agent samples per second through one full pass of actor and critic: forward, backward,
+    /// gradient clip and Adam (the update's epochs, without its preparation).
+    #[serde(default)]
+    pub learner_samples_per_s: f64,
+    /// The update's time by phase.
+    #[serde(flatten)]
+    pub timing: UpdateTiming,
 }
 
 /// Appends lines to a run's metrics file.

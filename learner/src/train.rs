@@ -374,6 +374,9 @@ impl Trainer {
                     chunks_rejected: self.chunks_rejected_before + stats.rejected,
                     collect_s,
                     update_s,
+                    learner_samples_per_s: (update.samples * update.passes) as f64
+                        / update.timing.passes_s(),
+                    timing: update.timing,
                 };
                 self.metrics.write(&m)?;
                 self.report(&m);

@@ -2,9 +2,11 @@
 //! compare runs side by side (`scripts/bench-peers.sh`).
 
 mod sim;
+mod train;
 mod transport;
 
 pub use sim::{SimBenchArgs, sim};
+pub use train::{TrainBenchArgs, train};
 pub use transport::{ProducerArgs, TransportBenchArgs, producer, transport};
 
 /// Timing windows per measurement; the median window is reported, so a moment of load from
