@@ -9,6 +9,11 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
+use crate::vector_math::{dot, squared_deviation, sum, vectorized};
+
+/// Rows whose gain and bias gradients are summed in f32 before joining the f64 total.
+const GRADIENT_BLOCK_ROWS: usize = 64;
+
 /// LayerNorm of `x` (…, D) with gain and bias (D).
 pub fn layer_norm(
     x: &Tensor,
@@ -44,10 +49,11 @@ fn elements<'a>(
 }
 
 /// Mean and reciprocal standard deviation of a row.
+#[inline(always)]
 fn moments(row: &[f32], eps: f32) -> (f32, f32) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let mean = sum(row) / n;
+    let var = squared_deviation(row, mean) / n;
     (mean, 1.0 / (var + eps).sqrt())
 }
 
@@ -89,12 +95,17 @@ impl CustomOp3 for Forward {
             elements(s3, l3, "bias")?,
         );
         let mut y = vec![0f32; x.len()];
-        for (row, out) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-            let (mean, r) = moments(row, self.eps);
-            for k in 0..d {
-                out[k] = (row[k] - mean) * r * g[k] + b[k];
-            }
-        }
+        vectorized(
+            #[inline(always)]
+            || {
+                for (row, out) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+                    let (mean, r) = moments(row, self.eps);
+                    for (((out, &x), &g), &b) in out.iter_mut().zip(row).zip(g).zip(b) {
+                        *out = (x - mean) * r * g + b;
+                    }
+                }
+            },
+        );
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -115,6 +126,66 @@ impl CustomOp3 for Forward {
         let grad_gain = packed.narrow(0, rows, 1)?.reshape(gain.shape())?;
         let grad_bias = packed.narrow(0, rows + 1, 1)?.reshape(gain.shape())?;
         Ok((Some(grad_x), Some(grad_gain), Some(grad_bias)))
+    }
+}
+
+/// The backward's per-row buffers. ∂L/∂g and ∂L/∂b sum over all rows: in f32 over blocks of
+/// rows (so the loop vectorizes), the blocks' sums in f64 (so thousands of rows lose no
+/// precision).
+struct BackwardScratch {
+    normalized: Vec<f32>,
+    u: Vec<f32>,
+    block_gain: Vec<f32>,
+    block_bias: Vec<f32>,
+    grad_gain: Vec<f64>,
+    grad_bias: Vec<f64>,
+}
+
+impl BackwardScratch {
+    fn new(d: usize) -> Self {
+        BackwardScratch {
+            normalized: vec![0.0; d],
+            u: vec![0.0; d],
+            block_gain: vec![0.0; d],
+            block_bias: vec![0.0; d],
+            grad_gain: vec![0.0; d],
+            grad_bias: vec![0.0; d],
+        }
+    }
+
+    /// One row: ∂L/∂x into `dx`, its terms of ∂L/∂g and ∂L/∂b into the block sums. Every slice
+    /// is cut to the width first, so the loops run without bounds checks and vectorize.
+    #[inline(always)]
+    fn row(&mut self, x: &[f32], dy: &[f32], g: &[f32], eps: f32, dx: &mut [f32]) {
+        let d = self.u.len();
+        let (x, dy, g, dx) = (&x[..d], &dy[..d], &g[..d], &mut dx[..d]);
+        let (normalized, u) = (&mut self.normalized[..d], &mut self.u[..d]);
+        let (block_gain, block_bias) = (&mut self.block_gain[..d], &mut self.block_bias[..d]);
+        let (mean, r) = moments(x, eps);
+        for k in 0..d {
+            normalized[k] = (x[k] - mean) * r;
+            u[k] = dy[k] * g[k];
+            block_gain[k] += dy[k] * normalized[k];
+            block_bias[k] += dy[k];
+        }
+        let mean_u = sum(u) / d as f32;
+        let mean_ux = dot(u, normalized) / d as f32;
+        for k in 0..d {
+            dx[k] = r * (u[k] - mean_u - normalized[k] * mean_ux);
+        }
+    }
+
+    /// Adds the block sums to the totals and starts a new block.
+    fn flush(&mut self) {
+        for (blocks, totals) in [
+            (&mut self.block_gain, &mut self.grad_gain),
+            (&mut self.block_bias, &mut self.grad_bias),
+        ] {
+            for (b, t) in blocks.iter_mut().zip(totals.iter_mut()) {
+                *t += *b as f64;
+                *b = 0.0;
+            }
+        }
     }
 }
 
@@ -148,32 +219,23 @@ impl CustomOp3 for Backward {
         let rows = x.len() / d;
         let mut out = vec![0f32; (rows + 2) * d];
         let (grad_x, sums) = out.split_at_mut(rows * d);
-        let (mut grad_gain, mut grad_bias) = (vec![0f64; d], vec![0f64; d]);
-        let mut normalized = vec![0f32; d];
-        for ((row, dy_row), dx) in x
-            .chunks_exact(d)
-            .zip(dy.chunks_exact(d))
-            .zip(grad_x.chunks_exact_mut(d))
-        {
-            let (mean, r) = moments(row, self.eps);
-            let (mut mean_u, mut mean_ux) = (0f32, 0f32);
-            for k in 0..d {
-                normalized[k] = (row[k] - mean) * r;
-                let u = dy_row[k] * g[k];
-                mean_u += u;
-                mean_ux += u * normalized[k];
-                grad_gain[k] += (dy_row[k] * normalized[k]) as f64;
-                grad_bias[k] += dy_row[k] as f64;
-            }
-            mean_u /= d as f32;
-            mean_ux /= d as f32;
-            for k in 0..d {
-                dx[k] = r * (dy_row[k] * g[k] - mean_u - normalized[k] * mean_ux);
-            }
-        }
+        let mut scratch = BackwardScratch::new(d);
+        vectorized(
+            #[inline(always)]
+            || {
+                let rows = x.chunks_exact(d).zip(dy.chunks_exact(d));
+                for (i, ((row, dy_row), dx)) in rows.zip(grad_x.chunks_exact_mut(d)).enumerate() {
+                    scratch.row(row, dy_row, g, self.eps, dx);
+                    if (i + 1).is_multiple_of(GRADIENT_BLOCK_ROWS) {
+                        scratch.flush();
+                    }
+                }
+            },
+        );
+        scratch.flush();
         for k in 0..d {
-            sums[k] = grad_gain[k] as f32;
-            sums[d + k] = grad_bias[k] as f32;
+            sums[k] = scratch.grad_gain[k] as f32;
+            sums[d + k] = scratch.grad_bias[k] as f32;
         }
         Ok((CpuStorage::F32(out), Shape::from_dims(&[rows + 2, d])))
     }
@@ -202,11 +264,11 @@ mod tests {
     fn matches_the_composed_layer_norm_forward_and_backward() {
         let dev = &Device::Cpu;
         let x =
-            Var::from_tensor(&(Tensor::randn(0f32, 3.0, (37, 19), dev).unwrap() + 2.0).unwrap())
+            Var::from_tensor(&(Tensor::randn(0f32, 3.0, (150, 19), dev).unwrap() + 2.0).unwrap())
                 .unwrap();
         let g = Var::from_tensor(&Tensor::randn(1f32, 0.5, 19, dev).unwrap()).unwrap();
         let b = Var::from_tensor(&Tensor::randn(0f32, 0.5, 19, dev).unwrap()).unwrap();
-        let weights = Tensor::randn(0f32, 1.0, (37, 19), dev).unwrap();
+        let weights = Tensor::randn(0f32, 1.0, (150, 19), dev).unwrap();
         let fused = layer_norm(x.as_tensor(), g.as_tensor(), b.as_tensor(), 1e-5).unwrap();
         let reference =
             candle_nn::ops::layer_norm_slow(x.as_tensor(), g.as_tensor(), b.as_tensor(), 1e-5)

@@ -5,10 +5,12 @@
 
 pub mod actor;
 mod error;
+mod gru;
 mod layer_norm;
 pub mod policy;
 mod random;
 pub mod rollout;
+mod vector_math;
 
 pub use error::{Error, Result};
 pub use random::RandomController;

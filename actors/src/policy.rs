@@ -13,7 +13,8 @@
 //! concatenation of every parameter, row-major, in the order they are listed by
 //! [`ParamSet::names`] (actor first, then critic; within a network the layers in forward order,
 //! weight before bias). LayerNorm is relform's fused op with a backward (`layer_norm`; candle-nn's
-//! fused one has none, its composed one is slow).
+//! fused one has none, its composed one is slow), and so is the GRU over a whole sequence
+//! (`gru`: the recurrence and its backpropagation through time, each one op).
 
 use candle_core::{D, DType, Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};
@@ -268,30 +269,17 @@ impl Gru {
         })
     }
 
-    /// One step; `mask` is (batch, 1), 0 where an episode starts.
-    fn step(&self, x: &Tensor, h: &Tensor, mask: &Tensor) -> candle_core::Result<Tensor> {
-        let h = h.broadcast_mul(mask)?;
-        // The three gates of a (batch, 3·64) product are strided views; element-wise ops on
-        // strided tensors take candle's slow indexed path, so make each gate contiguous.
-        let gates = |t: Tensor| -> candle_core::Result<Vec<Tensor>> {
-            t.chunk(3, D::Minus1)?
-                .into_iter()
-                .map(|g| g.contiguous())
-                .collect()
-        };
-        let gi = gates(self.input.forward(x)?)?;
-        let gh = gates(self.recurrent.forward(&h)?)?;
-        let r = candle_nn::ops::sigmoid(&(&gi[0] + &gh[0])?)?;
-        let z = candle_nn::ops::sigmoid(&(&gi[1] + &gh[1])?)?;
-        let n = tanh(&(&gi[2] + (r * &gh[2])?)?)?;
-        // h' = (1 − z)·n + z·h = n + z·(h − n)
-        &n + (z * (h - &n)?)?
+    /// All states over a time-major sequence (`RecurrentNet::sequence`): the input projections
+    /// of every step in one product, then the recurrence as one fused op (`crate::gru`).
+    fn sequence(&self, x: &Tensor, h0: &Tensor, masks: &Tensor) -> candle_core::Result<Tensor> {
+        crate::gru::gru_sequence(
+            &self.input.forward(x)?,
+            h0,
+            &self.recurrent.weight,
+            &self.recurrent.bias,
+            masks,
+        )
     }
-}
-
-/// tanh through the vectorized sigmoid: tanh x = 2σ(2x) − 1 (candle's CPU tanh is scalar).
-fn tanh(x: &Tensor) -> candle_core::Result<Tensor> {
-    candle_nn::ops::sigmoid(&x.affine(2.0, 0.0)?)?.affine(2.0, -1.0)
 }
 
 /// One recurrent network: feature layers, GRU, head.
@@ -368,18 +356,14 @@ impl RecurrentNet {
         for (linear, norm) in &self.layers {
             y = norm.forward(&linear.forward(&y)?.relu()?)?;
         }
-        let mut h = h0.clone();
-        let mut states = Vec::with_capacity(steps);
-        for t in 0..steps {
-            let rows = |m: &Tensor| m.narrow(0, t * batch, batch);
-            h = self.gru.step(&rows(&y)?, &h, &rows(masks)?)?;
-            states.push(h.clone());
+        if x.dim(0)? != steps * batch {
+            candle_core::bail!(
+                "a sequence of {steps} steps of {batch} sequences needs {} rows, got {}",
+                steps * batch,
+                x.dim(0)?
+            );
         }
-        let states = if steps == 1 {
-            h
-        } else {
-            Tensor::cat(&states, 0)?
-        };
+        let states = self.gru.sequence(&y, h0, masks)?;
         let out = self.head.forward(&self.gru_norm.forward(&states)?)?;
         Ok((out, states))
     }

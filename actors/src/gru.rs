@@ -1,0 +1,618 @@
+//! The GRU over a whole chunk of T steps as one op with its own backward: backpropagation
+//! through time in one pass.
+//!
+//! With the input projections g = x Wᵀ + b (all steps at once, one matrix product outside the
+//! op), the recurrent weight U (3H × H) and bias c (3H), the episode masks m and, for every
+//! step t, the masked previous state p = m_t ⊙ h_{t−1} (h_{−1} = h0):
+//!
+//! r = σ(g_r + U_r p + c_r), z = σ(g_z + U_z p + c_z), q = U_n p + c_n,
+//! n = tanh(g_n + r ⊙ q), h_t = (1 − z) ⊙ n + z ⊙ p.
+//!
+//! Backward, from t = T − 1 down, with δ = ∂L/∂h_t (the output's gradient plus what step t + 1
+//! sent back):
+//!
+//! a_n = δ ⊙ (1 − z) ⊙ (1 − n²), a_z = δ ⊙ (p − n) ⊙ z(1 − z), a_r = a_n ⊙ q ⊙ r(1 − r);
+//! ∂L/∂g_t = [a_r, a_z, a_n]; the recurrent pre-activations get e_t = [a_r, a_z, a_n ⊙ r];
+//! ∂L/∂p = δ ⊙ z + e_t U, sent to step t − 1 as m_t ⊙ ∂L/∂p (or to h0 at t = 0);
+//! ∂L/∂[U c] = Σ_t e_tᵀ [p_t 1], one matrix product over all steps after the loop.
+//!
+//! candle composes one step of this from about fifteen tensor ops forward and thirty backward,
+//! each a pass over the batch into a freshly allocated buffer, and keeps the whole graph. Here
+//! the forward keeps p, r, z, n and q (five floats per state element and step), and each
+//! direction is one matrix product and one element-wise pass per step. The products are faer's.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use faer::{Accum, MatMut, MatRef, Par};
+use std::sync::Mutex;
+
+use crate::vector_math::{sigmoid, tanh, vectorized};
+
+/// All T states (T·B, H), time-major (row t·B + b is step t of sequence b), of the GRU run from
+/// `h0` (B, H) over the input projections `gx` (T·B, 3H, gates in the order r, z, n) with the
+/// recurrent weight (3H, H) and bias (3H) and `masks` (T·B, 1), 0 where an episode starts.
+pub fn gru_sequence(
+    gx: &Tensor,
+    h0: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    masks: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let (batch, hidden) = h0.dims2()?;
+    let (rows, gates) = gx.dims2()?;
+    if hidden == 0 || batch == 0 || rows % batch != 0 || gates != 3 * hidden {
+        candle_core::bail!(
+            "gru: input projections of shape ({rows}, {gates}) for {batch} sequences of width {hidden}: need (T·{batch}, {})",
+            3 * hidden
+        );
+    }
+    if weight.dims() != [3 * hidden, hidden] || bias.dims() != [3 * hidden] {
+        candle_core::bail!(
+            "gru: recurrent weight {:?} and bias {:?} for width {hidden}: need [{}, {hidden}] and [{}]",
+            weight.dims(),
+            bias.dims(),
+            3 * hidden,
+            3 * hidden
+        );
+    }
+    let masks = masks.flatten_all()?.to_vec1::<f32>()?;
+    if masks.len() != rows {
+        candle_core::bail!("gru: {} masks for {rows} rows", masks.len());
+    }
+    // [U c]: the bias as one more column, so one product applies both.
+    let weight_and_bias = Tensor::cat(&[weight, &bias.unsqueeze(1)?], 1)?;
+    let op = Sequence {
+        batch,
+        hidden,
+        masks,
+        kept: Mutex::new(None),
+        keep: [gx, h0, weight, bias].iter().any(|t| t.track_op()),
+    };
+    gx.contiguous()?
+        .apply_op3(&h0.contiguous()?, &weight_and_bias, op)
+}
+
+/// The forward op. It keeps the activations its backward needs when an input takes part in a
+/// gradient computation.
+struct Sequence {
+    batch: usize,
+    hidden: usize,
+    masks: Vec<f32>,
+    keep: bool,
+    kept: Mutex<Option<Activations>>,
+}
+
+/// Per step and sequence, time-major like the output: p with a trailing 1 (T·B, H + 1), and
+/// the gate values r, z, n, q side by side (T·B, 4H).
+struct Activations {
+    previous: Vec<f32>,
+    gates: Vec<f32>,
+}
+
+/// The backward's sequential part, as an op without a backward of its own.
+struct Backward<'a> {
+    forward: &'a Sequence,
+    activations: &'a Activations,
+}
+
+/// The contiguous f32 elements a layout covers.
+fn elements<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(all) = storage else {
+        candle_core::bail!("gru: {what} must be f32");
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("gru: {what} must be contiguous");
+    };
+    Ok(&all[start..end])
+}
+
+fn poisoned() -> candle_core::Error {
+    candle_core::Error::Msg("gru: a thread panicked while holding the kept activations".into())
+}
+
+/// dst (= or +=) lhs · rhs, on one thread: the learner and the actors each give the network one
+/// core (`../shared/STACK-NOTES.md`).
+fn product(dst: MatMut<'_, f32>, accum: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
+    faer::linalg::matmul::matmul(dst, accum, lhs, rhs, 1.0, Par::Seq);
+}
+
+impl Sequence {
+    fn steps(&self) -> usize {
+        self.masks.len() / self.batch
+    }
+
+    /// Runs the recurrence: the states (T·B, H), and the activations into `kept` if given.
+    fn run(
+        &self,
+        gx: &[f32],
+        h0: &[f32],
+        weight_and_bias: &[f32],
+        mut kept: Option<&mut Activations>,
+    ) -> Vec<f32> {
+        let (b, h) = (self.batch, self.hidden);
+        let (rows, width) = (self.masks.len(), h + 1);
+        let mut states = vec![0f32; rows * h];
+        let mut previous = vec![0f32; b * width];
+        let mut recurrent = vec![0f32; b * 3 * h];
+        // The gate values of one row when they are not kept.
+        let mut scratch = vec![0f32; 4 * h];
+        let wb = MatRef::from_row_major_slice(weight_and_bias, 3 * h, width).transpose();
+        vectorized(
+            #[inline(always)]
+            || {
+                for t in 0..self.steps() {
+                    let step = t * b..(t + 1) * b;
+                    for (i, row) in step.clone().enumerate() {
+                        let before = if t == 0 {
+                            &h0[i * h..(i + 1) * h]
+                        } else {
+                            &states[(row - b) * h..(row - b + 1) * h]
+                        };
+                        let p = &mut previous[i * width..(i + 1) * width];
+                        let m = self.masks[row];
+                        for (p, &x) in p.iter_mut().zip(before) {
+                            *p = x * m;
+                        }
+                        p[h] = 1.0;
+                    }
+                    product(
+                        MatMut::from_row_major_slice_mut(&mut recurrent, b, 3 * h),
+                        Accum::Replace,
+                        MatRef::from_row_major_slice(&previous, b, width),
+                        wb,
+                    );
+                    for (i, row) in step.clone().enumerate() {
+                        let gates = match kept.as_deref_mut() {
+                            Some(a) => &mut a.gates[row * 4 * h..(row + 1) * 4 * h],
+                            None => &mut scratch,
+                        };
+                        gates_forward(
+                            &gx[row * 3 * h..(row + 1) * 3 * h],
+                            &recurrent[i * 3 * h..(i + 1) * 3 * h],
+                            &previous[i * width..i * width + h],
+                            gates,
+                            &mut states[row * h..(row + 1) * h],
+                        );
+                    }
+                    if let Some(a) = kept.as_deref_mut() {
+                        a.previous[step.start * width..step.end * width].copy_from_slice(&previous);
+                    }
+                }
+            },
+        );
+        states
+    }
+
+    fn zero_activations(&self) -> Activations {
+        let (rows, h) = (self.masks.len(), self.hidden);
+        Activations {
+            previous: vec![0f32; rows * (h + 1)],
+            gates: vec![0f32; rows * 4 * h],
+        }
+    }
+}
+
+/// One row of one step: from the input projections `g` (3H), the recurrent products `u` (3H)
+/// and the masked previous state `p` (H), the gate values [r z n q] (4H) and the state (H).
+#[inline(always)]
+fn gates_forward(g: &[f32], u: &[f32], p: &[f32], gates: &mut [f32], state: &mut [f32]) {
+    let h = state.len();
+    let (g_r, g_z, g_n) = (&g[..h], &g[h..2 * h], &g[2 * h..3 * h]);
+    let (u_r, u_z, u_n) = (&u[..h], &u[h..2 * h], &u[2 * h..3 * h]);
+    let p = &p[..h];
+    let (r, rest) = gates[..4 * h].split_at_mut(h);
+    let (z, rest) = rest.split_at_mut(h);
+    let (n, q) = rest.split_at_mut(h);
+    for k in 0..h {
+        r[k] = sigmoid(g_r[k] + u_r[k]);
+        z[k] = sigmoid(g_z[k] + u_z[k]);
+        q[k] = u_n[k];
+        n[k] = tanh(g_n[k] + r[k] * u_n[k]);
+        state[k] = n[k] + z[k] * (p[k] - n[k]);
+    }
+}
+
+/// One row of one step of the backward (module docs): from ∂L/∂h_t (`delta`, H), p (H) and the
+/// gate values (4H), ∂L/∂g (3H), e (3H) and the direct part δ ⊙ z of ∂L/∂p (H).
+#[inline(always)]
+fn gates_backward(
+    delta: &[f32],
+    p: &[f32],
+    gates: &[f32],
+    grad_gx: &mut [f32],
+    grad_recurrent: &mut [f32],
+    grad_previous: &mut [f32],
+) {
+    let h = delta.len();
+    let p = &p[..h];
+    let (r, z, n, q) = (
+        &gates[..h],
+        &gates[h..2 * h],
+        &gates[2 * h..3 * h],
+        &gates[3 * h..4 * h],
+    );
+    let (gx_r, rest) = grad_gx[..3 * h].split_at_mut(h);
+    let (gx_z, gx_n) = rest.split_at_mut(h);
+    let (e_r, rest) = grad_recurrent[..3 * h].split_at_mut(h);
+    let (e_z, e_n) = rest.split_at_mut(h);
+    let grad_previous = &mut grad_previous[..h];
+    for k in 0..h {
+        let a_n = delta[k] * (1.0 - z[k]) * (1.0 - n[k] * n[k]);
+        let a_z = delta[k] * (p[k] - n[k]) * z[k] * (1.0 - z[k]);
+        let a_r = a_n * q[k] * r[k] * (1.0 - r[k]);
+        gx_r[k] = a_r;
+        gx_z[k] = a_z;
+        gx_n[k] = a_n;
+        e_r[k] = a_r;
+        e_z[k] = a_z;
+        e_n[k] = a_n * r[k];
+        grad_previous[k] = delta[k] * z[k];
+    }
+}
+
+impl CustomOp3 for Sequence {
+    fn name(&self) -> &'static str {
+        "relform-gru-sequence"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (gx, h0, wb) = (
+            elements(s1, l1, "input projections")?,
+            elements(s2, l2, "initial state")?,
+            elements(s3, l3, "recurrent weight")?,
+        );
+        let states = if self.keep {
+            let mut kept = self.zero_activations();
+            let states = self.run(gx, h0, wb, Some(&mut kept));
+            *self.kept.lock().map_err(|_| poisoned())? = Some(kept);
+            states
+        } else {
+            self.run(gx, h0, wb, None)
+        };
+        let rows = self.masks.len();
+        Ok((CpuStorage::F32(states), Shape::from((rows, self.hidden))))
+    }
+
+    fn bwd(
+        &self,
+        _gx: &Tensor,
+        _h0: &Tensor,
+        weight_and_bias: &Tensor,
+        _states: &Tensor,
+        grad_states: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let guard = self.kept.lock().map_err(|_| poisoned())?;
+        // The forward keeps them whenever an input tracks gradients, the only case in which
+        // candle calls this.
+        let Some(activations) = guard.as_ref() else {
+            candle_core::bail!("gru: backward without the forward's activations");
+        };
+        let (rows, b, h) = (self.masks.len(), self.batch, self.hidden);
+        let packed = grad_states.contiguous()?.apply_op2_no_bwd(
+            weight_and_bias,
+            &Backward {
+                forward: self,
+                activations,
+            },
+        )?;
+        let grad_gx = packed.narrow(0, 0, rows * 3 * h)?.reshape((rows, 3 * h))?;
+        let grad_h0 = packed.narrow(0, rows * 3 * h, b * h)?.reshape((b, h))?;
+        let grad_wb = packed
+            .narrow(0, rows * 3 * h + b * h, 3 * h * (h + 1))?
+            .reshape((3 * h, h + 1))?;
+        Ok((Some(grad_gx), Some(grad_h0), Some(grad_wb)))
+    }
+}
+
+impl candle_core::CustomOp2 for Backward<'_> {
+    fn name(&self) -> &'static str {
+        "relform-gru-sequence-backward"
+    }
+
+    /// Packs, flat: ∂L/∂g (T·B · 3H), ∂L/∂h0 (B · H), ∂L/∂[U c] (3H · (H + 1)).
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let f = self.forward;
+        let a = self.activations;
+        let (b, h, rows) = (f.batch, f.hidden, f.masks.len());
+        let width = h + 1;
+        let grad_states = elements(s1, l1, "state gradient")?;
+        let wb = elements(s2, l2, "recurrent weight")?;
+        let gx_len = rows * 3 * h;
+        let mut packed = vec![0f32; gx_len + b * h + 3 * h * width];
+        let (grad_gx, rest) = packed.split_at_mut(gx_len);
+        let (grad_h0, grad_wb) = rest.split_at_mut(b * h);
+        // e_t for all steps (T·B, 3H), for the weight gradient after the loop.
+        let mut grad_recurrent = vec![0f32; gx_len];
+        // ∂L/∂h_t carried from step t + 1 (zero at the last step), then ∂L/∂p of this step.
+        let mut carried = vec![0f32; b * h];
+        let mut grad_previous = vec![0f32; b * h];
+        // U without its bias column: (3H, H) with row stride H + 1.
+        let u = MatRef::from_row_major_slice_with_stride(wb, 3 * h, h, width);
+        let mut delta = vec![0f32; h];
+        vectorized(
+            #[inline(always)]
+            || {
+                for t in (0..f.steps()).rev() {
+                    let step = t * b..(t + 1) * b;
+                    for (i, row) in step.clone().enumerate() {
+                        for ((d, &g), &c) in delta
+                            .iter_mut()
+                            .zip(&grad_states[row * h..(row + 1) * h])
+                            .zip(&carried[i * h..(i + 1) * h])
+                        {
+                            *d = g + c;
+                        }
+                        gates_backward(
+                            &delta,
+                            &a.previous[row * width..row * width + h],
+                            &a.gates[row * 4 * h..(row + 1) * 4 * h],
+                            &mut grad_gx[row * 3 * h..(row + 1) * 3 * h],
+                            &mut grad_recurrent[row * 3 * h..(row + 1) * 3 * h],
+                            &mut grad_previous[i * h..(i + 1) * h],
+                        );
+                    }
+                    product(
+                        MatMut::from_row_major_slice_mut(&mut grad_previous, b, h),
+                        Accum::Add,
+                        MatRef::from_row_major_slice(
+                            &grad_recurrent[step.start * 3 * h..step.end * 3 * h],
+                            b,
+                            3 * h,
+                        ),
+                        u,
+                    );
+                    let to = if t == 0 { &mut *grad_h0 } else { &mut carried };
+                    for (i, row) in step.enumerate() {
+                        let m = f.masks[row];
+                        for (to, &g) in to[i * h..(i + 1) * h]
+                            .iter_mut()
+                            .zip(&grad_previous[i * h..(i + 1) * h])
+                        {
+                            *to = g * m;
+                        }
+                    }
+                }
+            },
+        );
+        // ∂L/∂[U c] = Σ_t e_tᵀ [p_t 1] = Eᵀ P over all T·B rows.
+        product(
+            MatMut::from_row_major_slice_mut(grad_wb, 3 * h, width),
+            Accum::Replace,
+            MatRef::from_row_major_slice(&grad_recurrent, rows, 3 * h).transpose(),
+            MatRef::from_row_major_slice(&a.previous, rows, width),
+        );
+        let len = packed.len();
+        Ok((CpuStorage::F32(packed), Shape::from(len)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{D, DType, Device, Var};
+    use rand::{RngExt, SeedableRng};
+    use rand_pcg::Pcg64Mcg;
+
+    /// The same recurrence composed of candle's tensor ops, one step at a time: the reference.
+    fn composed(
+        gx: &Tensor,
+        h0: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        masks: &Tensor,
+    ) -> Tensor {
+        let (b, h) = h0.dims2().unwrap();
+        let steps = gx.dim(0).unwrap() / b;
+        let mut state = h0.clone();
+        let mut states = Vec::new();
+        for t in 0..steps {
+            let rows = |x: &Tensor| x.narrow(0, t * b, b).unwrap();
+            let p = state.broadcast_mul(&rows(masks)).unwrap();
+            let u = p
+                .matmul(&weight.t().unwrap())
+                .unwrap()
+                .broadcast_add(bias)
+                .unwrap();
+            let g = rows(gx);
+            let gate = |x: &Tensor, k: usize| x.narrow(D::Minus1, k * h, h).unwrap();
+            let r = candle_nn::ops::sigmoid(&(gate(&g, 0) + gate(&u, 0)).unwrap()).unwrap();
+            let z = candle_nn::ops::sigmoid(&(gate(&g, 1) + gate(&u, 1)).unwrap()).unwrap();
+            let n = (gate(&g, 2) + (&r * gate(&u, 2)).unwrap())
+                .unwrap()
+                .tanh()
+                .unwrap();
+            state = (&n + (z * (p - &n).unwrap()).unwrap()).unwrap();
+            states.push(state.clone());
+        }
+        Tensor::cat(&states, 0).unwrap()
+    }
+
+    struct Case {
+        gx: Var,
+        h0: Var,
+        weight: Var,
+        bias: Var,
+        masks: Tensor,
+        /// Weights of the scalar loss Σ w ⊙ states.
+        loss_weights: Tensor,
+    }
+
+    /// Random inputs, with episode starts (mask 0) scattered inside the chunk.
+    fn case(steps: usize, batch: usize, hidden: usize, seed: u64) -> Case {
+        let dev = &Device::Cpu;
+        let mut rng = Pcg64Mcg::seed_from_u64(seed);
+        let mut normal = |shape: &[usize], scale: f32| {
+            let n = shape.iter().product();
+            let v: Vec<f32> = (0..n)
+                .map(|_| scale * rng.sample::<f32, _>(rand_distr::StandardNormal))
+                .collect();
+            Tensor::from_vec(v, shape, dev).unwrap()
+        };
+        let var = |t: Tensor| Var::from_tensor(&t).unwrap();
+        let gx = var(normal(&[steps * batch, 3 * hidden], 1.0));
+        let h0 = var(normal(&[batch, hidden], 0.5));
+        let weight = var(normal(&[3 * hidden, hidden], 0.6));
+        let bias = var(normal(&[3 * hidden], 0.3));
+        let loss_weights = normal(&[steps * batch, hidden], 1.0);
+        let mut rng = Pcg64Mcg::seed_from_u64(seed + 1);
+        let masks: Vec<f32> = (0..steps * batch)
+            .map(|_| if rng.random_bool(0.3) { 0.0 } else { 1.0 })
+            .collect();
+        Case {
+            gx,
+            h0,
+            weight,
+            bias,
+            masks: Tensor::from_vec(masks, (steps * batch, 1), dev).unwrap(),
+            loss_weights,
+        }
+    }
+
+    impl Case {
+        fn fused(&self) -> Tensor {
+            gru_sequence(&self.gx, &self.h0, &self.weight, &self.bias, &self.masks).unwrap()
+        }
+
+        fn loss(&self, states: &Tensor) -> Tensor {
+            (states * &self.loss_weights).unwrap().sum_all().unwrap()
+        }
+
+        fn vars(&self) -> [(&Var, &'static str); 4] {
+            [
+                (&self.gx, "∂gx"),
+                (&self.h0, "∂h0"),
+                (&self.weight, "∂U"),
+                (&self.bias, "∂c"),
+            ]
+        }
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    fn assert_close(a: &[f32], b: &[f32], tolerance: f32, what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (k, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!(
+                (x - y).abs() <= tolerance * (1.0 + y.abs()),
+                "{what}[{k}]: {x} vs {y}"
+            );
+        }
+    }
+
+    #[test]
+    fn matches_the_composed_gru_forward_and_every_gradient() {
+        // Odd batches and widths, a single step, and chunks with resets inside.
+        for (steps, batch, hidden, seed) in [(1, 1, 3, 1), (1, 5, 4, 2), (6, 3, 5, 3), (10, 7, 9, 4)]
+        {
+            let c = case(steps, batch, hidden, seed);
+            let (fused, reference) = (
+                c.fused(),
+                composed(&c.gx, &c.h0, &c.weight, &c.bias, &c.masks),
+            );
+            let shape = format!("T {steps}, B {batch}, H {hidden}");
+            assert_close(
+                &values(&fused),
+                &values(&reference),
+                1e-5,
+                &format!("states ({shape})"),
+            );
+            let (gf, gr) = (
+                c.loss(&fused).backward().unwrap(),
+                c.loss(&reference).backward().unwrap(),
+            );
+            for (var, what) in c.vars() {
+                assert_close(
+                    &values(gf.get(var.as_tensor()).unwrap()),
+                    &values(gr.get(var.as_tensor()).unwrap()),
+                    1e-4,
+                    &format!("{what} ({shape})"),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let c = case(5, 3, 4, 7);
+        let grads = c.loss(&c.fused()).backward().unwrap();
+        let eps = 1e-2f32;
+        for (var, what) in c.vars() {
+            let analytic = values(grads.get(var.as_tensor()).unwrap());
+            let original = values(var.as_tensor());
+            // A spread of elements of each input.
+            for k in (0..original.len()).step_by(original.len().div_ceil(7)) {
+                let loss_at = |delta: f32| {
+                    let mut v = original.clone();
+                    v[k] += delta;
+                    var.set(&Tensor::from_vec(v, var.shape(), var.device()).unwrap())
+                        .unwrap();
+                    c.loss(&c.fused()).to_scalar::<f32>().unwrap() as f64
+                };
+                let numeric = ((loss_at(eps) - loss_at(-eps)) / (2.0 * eps as f64)) as f32;
+                var.set(&Tensor::from_vec(original.clone(), var.shape(), var.device()).unwrap())
+                    .unwrap();
+                assert!(
+                    (numeric - analytic[k]).abs() <= 2e-2 * (1.0 + analytic[k].abs()),
+                    "{what}[{k}]: finite difference {numeric}, backward {}",
+                    analytic[k]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn shapes_it_cannot_run_are_named_errors() {
+        let c = case(2, 3, 4, 9);
+        let dev = &Device::Cpu;
+        let error = |gx: &Tensor, h0: &Tensor, w: &Tensor, masks: &Tensor| {
+            gru_sequence(gx, h0, w, &c.bias, masks)
+                .unwrap_err()
+                .to_string()
+        };
+        let narrow_gx = Tensor::zeros((6, 11), DType::F32, dev).unwrap();
+        let e = error(&narrow_gx, &c.h0, &c.weight, &c.masks);
+        assert!(e.contains("(6, 11)") && e.contains("need (T·3, 12)"), "{e}");
+        let ragged_gx = Tensor::zeros((7, 12), DType::F32, dev).unwrap();
+        assert!(error(&ragged_gx, &c.h0, &c.weight, &c.masks).contains("(7, 12)"));
+        let square = Tensor::zeros((4, 4), DType::F32, dev).unwrap();
+        let e = error(&c.gx, &c.h0, &square, &c.masks);
+        assert!(e.contains("recurrent weight [4, 4]"), "{e}");
+        let few_masks = Tensor::ones((5, 1), DType::F32, dev).unwrap();
+        let e = error(&c.gx, &c.h0, &c.weight, &few_masks);
+        assert!(e.contains("5 masks for 6 rows"), "{e}");
+    }
+
+    #[test]
+    fn inference_keeps_no_activations_and_computes_the_same_states() {
+        let c = case(4, 3, 5, 11);
+        let detached = gru_sequence(
+            &c.gx.as_tensor().detach(),
+            &c.h0.as_tensor().detach(),
+            &c.weight.as_tensor().detach(),
+            &c.bias.as_tensor().detach(),
+            &c.masks,
+        )
+        .unwrap();
+        assert!(!detached.track_op());
+        assert_close(&values(&detached), &values(&c.fused()), 0.0, "states");
+    }
+}
