@@ -1,9 +1,9 @@
 //! The GRU over a whole chunk of T steps as one op with its own backward: backpropagation
 //! through time in one pass.
 //!
-//! With the input projections g = x Wᵀ + b (all steps at once, one matrix product outside the
-//! op), the recurrent weight U (3H × H) and bias c (3H), the episode masks m and, for every
-//! step t, the masked previous state p = m_t ⊙ h_{t−1} (h_{−1} = h0):
+//! With the input projections g = x Wᵀ + b (all steps at once, one matrix product), the
+//! recurrent weight U (3H × H) and bias c (3H), the episode masks m and, for every step t, the
+//! masked previous state p = m_t ⊙ h_{t−1} (h_{−1} = h0):
 //!
 //! r = σ(g_r + U_r p + c_r), z = σ(g_z + U_z p + c_z), q = U_n p + c_n,
 //! n = tanh(g_n + r ⊙ q), h_t = (1 − z) ⊙ n + z ⊙ p.
@@ -14,7 +14,8 @@
 //! a_n = δ ⊙ (1 − z) ⊙ (1 − n²), a_z = δ ⊙ (p − n) ⊙ z(1 − z), a_r = a_n ⊙ q ⊙ r(1 − r);
 //! ∂L/∂g_t = [a_r, a_z, a_n]; the recurrent pre-activations get e_t = [a_r, a_z, a_n ⊙ r];
 //! ∂L/∂p = δ ⊙ z + e_t U, sent to step t − 1 as m_t ⊙ ∂L/∂p (or to h0 at t = 0);
-//! ∂L/∂[U c] = Σ_t e_tᵀ [p_t 1], one matrix product over all steps after the loop.
+//! ∂L/∂[U c] = Σ_t e_tᵀ [p_t 1], and with G = ∂L/∂g over all steps, ∂L/∂W = Gᵀ x,
+//! ∂L/∂b = Gᵀ 1 and ∂L/∂x = G W: one matrix product each, after the loop.
 //!
 //! candle composes one step of this from about fifteen tensor ops forward and thirty backward,
 //! each a pass over the batch into a freshly allocated buffer, and keeps the whole graph. Here
@@ -22,53 +23,112 @@
 //! direction is one matrix product and one element-wise pass per step. The products are faer's.
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
-use faer::{Accum, MatMut, MatRef, Par};
+use faer::{Accum, MatMut, MatRef};
 use std::sync::Mutex;
 
+use crate::cpu_storage::elements;
+use crate::matrix::{product, strided, strided_mut};
 use crate::vector_math::{sigmoid, tanh, vectorized};
 
+/// The op's name in errors.
+const OP: &str = "gru";
+
 /// All T states (T·B, H), time-major (row t·B + b is step t of sequence b), of the GRU run from
-/// `h0` (B, H) over the input projections `gx` (T·B, 3H, gates in the order r, z, n) with the
-/// recurrent weight (3H, H) and bias (3H) and `masks` (T·B, 1), 0 where an episode starts.
+/// `h0` (B, H) over the inputs `x` (T·B, I) with the input weight (3H, I) and bias (3H), the
+/// recurrent weight (3H, H) and bias (3H) — gates in the order r, z, n — and `masks` (T·B, 1),
+/// 0 where an episode starts.
 pub fn gru_sequence(
-    gx: &Tensor,
+    x: &Tensor,
     h0: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
+    (input_weight, input_bias): (&Tensor, &Tensor),
+    (weight, bias): (&Tensor, &Tensor),
     masks: &Tensor,
 ) -> candle_core::Result<Tensor> {
     let (batch, hidden) = h0.dims2()?;
-    let (rows, gates) = gx.dims2()?;
-    if hidden == 0 || batch == 0 || rows % batch != 0 || gates != 3 * hidden {
+    let (rows, inputs) = x.dims2()?;
+    if hidden == 0 || batch == 0 || rows % batch != 0 {
         candle_core::bail!(
-            "gru: input projections of shape ({rows}, {gates}) for {batch} sequences of width {hidden}: need (T·{batch}, {})",
-            3 * hidden
+            "{OP}: inputs of shape ({rows}, {inputs}) for {batch} sequences of width {hidden}: need T·{batch} rows"
         );
     }
-    if weight.dims() != [3 * hidden, hidden] || bias.dims() != [3 * hidden] {
-        candle_core::bail!(
-            "gru: recurrent weight {:?} and bias {:?} for width {hidden}: need [{}, {hidden}] and [{}]",
-            weight.dims(),
-            bias.dims(),
-            3 * hidden,
-            3 * hidden
-        );
+    for (t, name, width) in [
+        (input_weight, "input weight", inputs),
+        (weight, "recurrent weight", hidden),
+    ] {
+        if t.dims() != [3 * hidden, width] {
+            candle_core::bail!(
+                "{OP}: {name} {:?} for inputs of width {width} and states of width {hidden}: need [{}, {width}]",
+                t.dims(),
+                3 * hidden
+            );
+        }
+    }
+    for (t, name) in [(input_bias, "input bias"), (bias, "recurrent bias")] {
+        if t.dims() != [3 * hidden] {
+            candle_core::bail!("{OP}: {name} {:?}: need [{}]", t.dims(), 3 * hidden);
+        }
     }
     let masks = masks.flatten_all()?.to_vec1::<f32>()?;
     if masks.len() != rows {
-        candle_core::bail!("gru: {} masks for {rows} rows", masks.len());
+        candle_core::bail!("{OP}: {} masks for {rows} rows", masks.len());
     }
-    // [U c]: the bias as one more column, so one product applies both.
-    let weight_and_bias = Tensor::cat(&[weight, &bias.unsqueeze(1)?], 1)?;
+    // [W b U c] (3H, I + 1 + H + 1): every parameter in one input, as candle's custom ops take
+    // three, and each bias beside its weight so one product applies both.
+    let column = |b: &Tensor| b.unsqueeze(1);
+    let parameters = Tensor::cat(
+        &[input_weight, &column(input_bias)?, weight, &column(bias)?],
+        1,
+    )?;
     let op = Sequence {
         batch,
         hidden,
+        inputs,
         masks,
         kept: Mutex::new(None),
-        keep: [gx, h0, weight, bias].iter().any(|t| t.track_op()),
+        keep: [x, h0, input_weight, input_bias, weight, bias]
+            .iter()
+            .any(|t| t.track_op()),
     };
-    gx.contiguous()?
-        .apply_op3(&h0.contiguous()?, &weight_and_bias, op)
+    x.contiguous()?
+        .apply_op3(&h0.contiguous()?, &parameters, op)
+}
+
+/// Views of [W b U c] (3H × (I + 1 + H + 1), row-major).
+struct Parameters<'a> {
+    all: &'a [f32],
+    inputs: usize,
+    hidden: usize,
+}
+
+impl<'a> Parameters<'a> {
+    fn width(&self) -> usize {
+        self.inputs + self.hidden + 2
+    }
+
+    /// W (3H, I).
+    fn input_weight(&self) -> MatRef<'a, f32> {
+        strided(self.all, 3 * self.hidden, self.inputs, self.width())
+    }
+
+    /// b (3H).
+    fn input_bias(&self, gate: usize) -> f32 {
+        self.all[gate * self.width() + self.inputs]
+    }
+
+    /// [U c] (3H, H + 1).
+    fn recurrent(&self) -> MatRef<'a, f32> {
+        strided(
+            &self.all[self.inputs + 1..],
+            3 * self.hidden,
+            self.hidden + 1,
+            self.width(),
+        )
+    }
+
+    /// U (3H, H).
+    fn recurrent_weight(&self) -> MatRef<'a, f32> {
+        self.recurrent().subcols(0, self.hidden)
+    }
 }
 
 /// The forward op. It keeps the activations its backward needs when an input takes part in a
@@ -76,13 +136,15 @@ pub fn gru_sequence(
 struct Sequence {
     batch: usize,
     hidden: usize,
+    inputs: usize,
     masks: Vec<f32>,
     keep: bool,
     kept: Mutex<Option<Activations>>,
 }
 
 /// Per step and sequence, time-major like the output: p with a trailing 1 (T·B, H + 1), and
-/// the gate values r, z, n, q side by side (T·B, 4H).
+/// the gate values r, z, n, q side by side (T·B, 4H). (The input projections are not kept:
+/// the backward does not need them.)
 struct Activations {
     previous: Vec<f32>,
     gates: Vec<f32>,
@@ -94,29 +156,8 @@ struct Backward<'a> {
     activations: &'a Activations,
 }
 
-/// The contiguous f32 elements a layout covers.
-fn elements<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(all) = storage else {
-        candle_core::bail!("gru: {what} must be f32");
-    };
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("gru: {what} must be contiguous");
-    };
-    Ok(&all[start..end])
-}
-
 fn poisoned() -> candle_core::Error {
     candle_core::Error::Msg("gru: a thread panicked while holding the kept activations".into())
-}
-
-/// dst (= or +=) lhs · rhs, on one thread: the learner and the actors each give the network one
-/// core (`../shared/STACK-NOTES.md`).
-fn product(dst: MatMut<'_, f32>, accum: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
-    faer::linalg::matmul::matmul(dst, accum, lhs, rhs, 1.0, Par::Seq);
 }
 
 impl Sequence {
@@ -127,19 +168,29 @@ impl Sequence {
     /// Runs the recurrence: the states (T·B, H), and the activations into `kept` if given.
     fn run(
         &self,
-        gx: &[f32],
+        x: &[f32],
         h0: &[f32],
-        weight_and_bias: &[f32],
+        parameters: &Parameters<'_>,
         mut kept: Option<&mut Activations>,
     ) -> Vec<f32> {
         let (b, h) = (self.batch, self.hidden);
         let (rows, width) = (self.masks.len(), h + 1);
+        // g = x Wᵀ + b for all steps at once: each row starts as b, the product is added.
+        let mut gx: Vec<f32> = (0..rows)
+            .flat_map(|_| (0..3 * h).map(|k| parameters.input_bias(k)))
+            .collect();
+        product(
+            MatMut::from_row_major_slice_mut(&mut gx, rows, 3 * h),
+            Accum::Add,
+            MatRef::from_row_major_slice(x, rows, self.inputs),
+            parameters.input_weight().transpose(),
+        );
         let mut states = vec![0f32; rows * h];
         let mut previous = vec![0f32; b * width];
         let mut recurrent = vec![0f32; b * 3 * h];
         // The gate values of one row when they are not kept.
         let mut scratch = vec![0f32; 4 * h];
-        let wb = MatRef::from_row_major_slice(weight_and_bias, 3 * h, width).transpose();
+        let wb = parameters.recurrent().transpose();
         vectorized(
             #[inline(always)]
             || {
@@ -184,6 +235,14 @@ impl Sequence {
             },
         );
         states
+    }
+
+    fn parameters<'a>(&self, all: &'a [f32]) -> Parameters<'a> {
+        Parameters {
+            all,
+            inputs: self.inputs,
+            hidden: self.hidden,
+        }
     }
 
     fn zero_activations(&self) -> Activations {
@@ -267,18 +326,19 @@ impl CustomOp3 for Sequence {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (gx, h0, wb) = (
-            elements(s1, l1, "input projections")?,
-            elements(s2, l2, "initial state")?,
-            elements(s3, l3, "recurrent weight")?,
+        let (x, h0, all) = (
+            elements(s1, l1, OP, "inputs")?,
+            elements(s2, l2, OP, "initial state")?,
+            elements(s3, l3, OP, "parameters")?,
         );
+        let parameters = self.parameters(all);
         let states = if self.keep {
             let mut kept = self.zero_activations();
-            let states = self.run(gx, h0, wb, Some(&mut kept));
+            let states = self.run(x, h0, &parameters, Some(&mut kept));
             *self.kept.lock().map_err(|_| poisoned())? = Some(kept);
             states
         } else {
-            self.run(gx, h0, wb, None)
+            self.run(x, h0, &parameters, None)
         };
         let rows = self.masks.len();
         Ok((CpuStorage::F32(states), Shape::from((rows, self.hidden))))
@@ -286,9 +346,9 @@ impl CustomOp3 for Sequence {
 
     fn bwd(
         &self,
-        _gx: &Tensor,
+        x: &Tensor,
         _h0: &Tensor,
-        weight_and_bias: &Tensor,
+        parameters: &Tensor,
         _states: &Tensor,
         grad_states: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
@@ -296,55 +356,64 @@ impl CustomOp3 for Sequence {
         // The forward keeps them whenever an input tracks gradients, the only case in which
         // candle calls this.
         let Some(activations) = guard.as_ref() else {
-            candle_core::bail!("gru: backward without the forward's activations");
+            candle_core::bail!("{OP}: backward without the forward's activations");
         };
         let (rows, b, h) = (self.masks.len(), self.batch, self.hidden);
-        let packed = grad_states.contiguous()?.apply_op2_no_bwd(
-            weight_and_bias,
+        let packed = grad_states.contiguous()?.apply_op3_no_bwd(
+            x,
+            parameters,
             &Backward {
                 forward: self,
                 activations,
             },
         )?;
-        let grad_gx = packed.narrow(0, 0, rows * 3 * h)?.reshape((rows, 3 * h))?;
-        let grad_h0 = packed.narrow(0, rows * 3 * h, b * h)?.reshape((b, h))?;
-        let grad_wb = packed
-            .narrow(0, rows * 3 * h + b * h, 3 * h * (h + 1))?
-            .reshape((3 * h, h + 1))?;
-        Ok((Some(grad_gx), Some(grad_h0), Some(grad_wb)))
+        let sizes = [rows * self.inputs, b * h];
+        let grad_x = packed
+            .narrow(0, 0, sizes[0])?
+            .reshape((rows, self.inputs))?;
+        let grad_h0 = packed.narrow(0, sizes[0], sizes[1])?.reshape((b, h))?;
+        let grad_parameters = packed
+            .narrow(0, sizes[0] + sizes[1], parameters.elem_count())?
+            .reshape(parameters.shape())?;
+        Ok((Some(grad_x), Some(grad_h0), Some(grad_parameters)))
     }
 }
 
-impl candle_core::CustomOp2 for Backward<'_> {
+impl CustomOp3 for Backward<'_> {
     fn name(&self) -> &'static str {
         "relform-gru-sequence-backward"
     }
 
-    /// Packs, flat: ∂L/∂g (T·B · 3H), ∂L/∂h0 (B · H), ∂L/∂[U c] (3H · (H + 1)).
+    /// Packs, flat: ∂L/∂x (T·B · I), ∂L/∂h0 (B · H), ∂L/∂[W b U c] (3H · (I + 1 + H + 1)).
     fn cpu_fwd(
         &self,
         s1: &CpuStorage,
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let f = self.forward;
         let a = self.activations;
-        let (b, h, rows) = (f.batch, f.hidden, f.masks.len());
+        let (b, h, rows, inputs) = (f.batch, f.hidden, f.masks.len(), f.inputs);
         let width = h + 1;
-        let grad_states = elements(s1, l1, "state gradient")?;
-        let wb = elements(s2, l2, "recurrent weight")?;
+        let grad_states = elements(s1, l1, OP, "state gradient")?;
+        let x = elements(s2, l2, OP, "inputs")?;
+        let parameters = f.parameters(elements(s3, l3, OP, "parameters")?);
+        let parameters_width = parameters.width();
         let gx_len = rows * 3 * h;
-        let mut packed = vec![0f32; gx_len + b * h + 3 * h * width];
-        let (grad_gx, rest) = packed.split_at_mut(gx_len);
-        let (grad_h0, grad_wb) = rest.split_at_mut(b * h);
+        let mut packed = vec![0f32; rows * inputs + b * h + 3 * h * parameters_width];
+        let (grad_x, rest) = packed.split_at_mut(rows * inputs);
+        let (grad_h0, grad_parameters) = rest.split_at_mut(b * h);
+        // ∂L/∂g for all steps (T·B, 3H).
+        let mut grad_gx = vec![0f32; gx_len];
         // e_t for all steps (T·B, 3H), for the weight gradient after the loop.
         let mut grad_recurrent = vec![0f32; gx_len];
         // ∂L/∂h_t carried from step t + 1 (zero at the last step), then ∂L/∂p of this step.
         let mut carried = vec![0f32; b * h];
         let mut grad_previous = vec![0f32; b * h];
-        // U without its bias column: (3H, H) with row stride H + 1.
-        let u = MatRef::from_row_major_slice_with_stride(wb, 3 * h, h, width);
+        let u = parameters.recurrent_weight();
         let mut delta = vec![0f32; h];
         vectorized(
             #[inline(always)]
@@ -392,11 +461,33 @@ impl candle_core::CustomOp2 for Backward<'_> {
             },
         );
         // ∂L/∂[U c] = Σ_t e_tᵀ [p_t 1] = Eᵀ P over all T·B rows.
+        let recurrent_columns = &mut grad_parameters[inputs + 1..];
         product(
-            MatMut::from_row_major_slice_mut(grad_wb, 3 * h, width),
+            strided_mut(recurrent_columns, 3 * h, width, parameters_width),
             Accum::Replace,
             MatRef::from_row_major_slice(&grad_recurrent, rows, 3 * h).transpose(),
             MatRef::from_row_major_slice(&a.previous, rows, width),
+        );
+        // ∂L/∂W = Gᵀ x, ∂L/∂b = Gᵀ 1, ∂L/∂x = G W, with G = ∂L/∂g.
+        let g = MatRef::from_row_major_slice(&grad_gx, rows, 3 * h);
+        product(
+            strided_mut(grad_parameters, 3 * h, inputs, parameters_width),
+            Accum::Replace,
+            g.transpose(),
+            MatRef::from_row_major_slice(x, rows, inputs),
+        );
+        let ones = vec![1f32; rows];
+        product(
+            strided_mut(&mut grad_parameters[inputs..], 3 * h, 1, parameters_width),
+            Accum::Replace,
+            g.transpose(),
+            MatRef::from_column_major_slice(&ones, rows, 1),
+        );
+        product(
+            MatMut::from_row_major_slice_mut(grad_x, rows, inputs),
+            Accum::Replace,
+            g,
+            parameters.input_weight(),
         );
         let len = packed.len();
         Ok((CpuStorage::F32(packed), Shape::from(len)))
@@ -411,13 +502,19 @@ mod tests {
     use rand_pcg::Pcg64Mcg;
 
     /// The same recurrence composed of candle's tensor ops, one step at a time: the reference.
-    fn composed(
-        gx: &Tensor,
-        h0: &Tensor,
-        weight: &Tensor,
-        bias: &Tensor,
-        masks: &Tensor,
-    ) -> Tensor {
+    fn composed(c: &Case) -> Tensor {
+        let (h0, weight, bias, masks) = (
+            c.h0.as_tensor(),
+            c.weight.as_tensor(),
+            c.bias.as_tensor(),
+            &c.masks,
+        );
+        let gx =
+            c.x.matmul(&c.input_weight.t().unwrap())
+                .unwrap()
+                .broadcast_add(&c.input_bias)
+                .unwrap();
+        let gx = &gx;
         let (b, h) = h0.dims2().unwrap();
         let steps = gx.dim(0).unwrap() / b;
         let mut state = h0.clone();
@@ -445,7 +542,9 @@ mod tests {
     }
 
     struct Case {
-        gx: Var,
+        x: Var,
+        input_weight: Var,
+        input_bias: Var,
         h0: Var,
         weight: Var,
         bias: Var,
@@ -455,7 +554,7 @@ mod tests {
     }
 
     /// Random inputs, with episode starts (mask 0) scattered inside the chunk.
-    fn case(steps: usize, batch: usize, hidden: usize, seed: u64) -> Case {
+    fn case(steps: usize, batch: usize, hidden: usize, inputs: usize, seed: u64) -> Case {
         let dev = &Device::Cpu;
         let mut rng = Pcg64Mcg::seed_from_u64(seed);
         let mut normal = |shape: &[usize], scale: f32| {
@@ -466,7 +565,9 @@ mod tests {
             Tensor::from_vec(v, shape, dev).unwrap()
         };
         let var = |t: Tensor| Var::from_tensor(&t).unwrap();
-        let gx = var(normal(&[steps * batch, 3 * hidden], 1.0));
+        let x = var(normal(&[steps * batch, inputs], 1.0));
+        let input_weight = var(normal(&[3 * hidden, inputs], 0.7));
+        let input_bias = var(normal(&[3 * hidden], 0.3));
         let h0 = var(normal(&[batch, hidden], 0.5));
         let weight = var(normal(&[3 * hidden, hidden], 0.6));
         let bias = var(normal(&[3 * hidden], 0.3));
@@ -476,7 +577,9 @@ mod tests {
             .map(|_| if rng.random_bool(0.3) { 0.0 } else { 1.0 })
             .collect();
         Case {
-            gx,
+            x,
+            input_weight,
+            input_bias,
             h0,
             weight,
             bias,
@@ -487,16 +590,25 @@ mod tests {
 
     impl Case {
         fn fused(&self) -> Tensor {
-            gru_sequence(&self.gx, &self.h0, &self.weight, &self.bias, &self.masks).unwrap()
+            gru_sequence(
+                &self.x,
+                &self.h0,
+                (&self.input_weight, &self.input_bias),
+                (&self.weight, &self.bias),
+                &self.masks,
+            )
+            .unwrap()
         }
 
         fn loss(&self, states: &Tensor) -> Tensor {
             (states * &self.loss_weights).unwrap().sum_all().unwrap()
         }
 
-        fn vars(&self) -> [(&Var, &'static str); 4] {
+        fn vars(&self) -> [(&Var, &'static str); 6] {
             [
-                (&self.gx, "∂gx"),
+                (&self.x, "∂x"),
+                (&self.input_weight, "∂W"),
+                (&self.input_bias, "∂b"),
                 (&self.h0, "∂h0"),
                 (&self.weight, "∂U"),
                 (&self.bias, "∂c"),
@@ -521,14 +633,15 @@ mod tests {
     #[test]
     fn matches_the_composed_gru_forward_and_every_gradient() {
         // Odd batches and widths, a single step, and chunks with resets inside.
-        for (steps, batch, hidden, seed) in [(1, 1, 3, 1), (1, 5, 4, 2), (6, 3, 5, 3), (10, 7, 9, 4)]
-        {
-            let c = case(steps, batch, hidden, seed);
-            let (fused, reference) = (
-                c.fused(),
-                composed(&c.gx, &c.h0, &c.weight, &c.bias, &c.masks),
-            );
-            let shape = format!("T {steps}, B {batch}, H {hidden}");
+        for (steps, batch, hidden, inputs, seed) in [
+            (1, 1, 3, 2, 1),
+            (1, 5, 4, 7, 2),
+            (6, 3, 5, 1, 3),
+            (10, 7, 9, 13, 4),
+        ] {
+            let c = case(steps, batch, hidden, inputs, seed);
+            let (fused, reference) = (c.fused(), composed(&c));
+            let shape = format!("T {steps}, B {batch}, H {hidden}, I {inputs}");
             assert_close(
                 &values(&fused),
                 &values(&reference),
@@ -552,7 +665,7 @@ mod tests {
 
     #[test]
     fn gradients_match_finite_differences() {
-        let c = case(5, 3, 4, 7);
+        let c = case(5, 3, 4, 6, 7);
         let grads = c.loss(&c.fused()).backward().unwrap();
         let eps = 1e-2f32;
         for (var, what) in c.vars() {
@@ -581,34 +694,47 @@ mod tests {
 
     #[test]
     fn shapes_it_cannot_run_are_named_errors() {
-        let c = case(2, 3, 4, 9);
+        let c = case(2, 3, 4, 5, 9);
         let dev = &Device::Cpu;
-        let error = |gx: &Tensor, h0: &Tensor, w: &Tensor, masks: &Tensor| {
-            gru_sequence(gx, h0, w, &c.bias, masks)
-                .unwrap_err()
-                .to_string()
+        let zeros = |shape: &[usize]| Tensor::zeros(shape, DType::F32, dev).unwrap();
+        let error = |x: &Tensor, input_weight: &Tensor, weight: &Tensor, masks: &Tensor| {
+            gru_sequence(
+                x,
+                &c.h0,
+                (input_weight, &c.input_bias),
+                (weight, &c.bias),
+                masks,
+            )
+            .unwrap_err()
+            .to_string()
         };
-        let narrow_gx = Tensor::zeros((6, 11), DType::F32, dev).unwrap();
-        let e = error(&narrow_gx, &c.h0, &c.weight, &c.masks);
-        assert!(e.contains("(6, 11)") && e.contains("need (T·3, 12)"), "{e}");
-        let ragged_gx = Tensor::zeros((7, 12), DType::F32, dev).unwrap();
-        assert!(error(&ragged_gx, &c.h0, &c.weight, &c.masks).contains("(7, 12)"));
-        let square = Tensor::zeros((4, 4), DType::F32, dev).unwrap();
-        let e = error(&c.gx, &c.h0, &square, &c.masks);
+        let (x, w, u) = (
+            c.x.as_tensor(),
+            c.input_weight.as_tensor(),
+            c.weight.as_tensor(),
+        );
+        let e = error(&zeros(&[7, 5]), w, u, &c.masks);
+        assert!(e.contains("(7, 5)") && e.contains("need T·3 rows"), "{e}");
+        let e = error(&zeros(&[6, 4]), w, u, &c.masks);
+        assert!(
+            e.contains("input weight [12, 5]") && e.contains("need [12, 4]"),
+            "{e}"
+        );
+        let e = error(x, w, &zeros(&[4, 4]), &c.masks);
         assert!(e.contains("recurrent weight [4, 4]"), "{e}");
-        let few_masks = Tensor::ones((5, 1), DType::F32, dev).unwrap();
-        let e = error(&c.gx, &c.h0, &c.weight, &few_masks);
+        let e = error(x, w, u, &zeros(&[5, 1]));
         assert!(e.contains("5 masks for 6 rows"), "{e}");
     }
 
     #[test]
     fn inference_keeps_no_activations_and_computes_the_same_states() {
-        let c = case(4, 3, 5, 11);
+        let c = case(4, 3, 5, 6, 11);
+        let d = |v: &Var| v.as_tensor().detach();
         let detached = gru_sequence(
-            &c.gx.as_tensor().detach(),
-            &c.h0.as_tensor().detach(),
-            &c.weight.as_tensor().detach(),
-            &c.bias.as_tensor().detach(),
+            &d(&c.x),
+            &d(&c.h0),
+            (&d(&c.input_weight), &d(&c.input_bias)),
+            (&d(&c.weight), &d(&c.bias)),
             &c.masks,
         )
         .unwrap();

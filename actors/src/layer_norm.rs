@@ -9,7 +9,11 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
+use crate::cpu_storage::elements;
 use crate::vector_math::{dot, squared_deviation, sum, vectorized};
+
+/// The op's name in errors.
+const OP: &str = "layer norm";
 
 /// Rows whose gain and bias gradients are summed in f32 before joining the f64 total.
 const GRADIENT_BLOCK_ROWS: usize = 64;
@@ -33,21 +37,6 @@ struct Backward {
     eps: f32,
 }
 
-/// The contiguous f32 elements a layout covers.
-fn elements<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(all) = storage else {
-        candle_core::bail!("layer norm: {what} must be f32");
-    };
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("layer norm: {what} must be contiguous");
-    };
-    Ok(&all[start..end])
-}
-
 /// Mean and reciprocal standard deviation of a row.
 #[inline(always)]
 fn moments(row: &[f32], eps: f32) -> (f32, f32) {
@@ -55,6 +44,15 @@ fn moments(row: &[f32], eps: f32) -> (f32, f32) {
     let mean = sum(row) / n;
     let var = squared_deviation(row, mean) / n;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// One row of the forward: `out` = (x − μ) r ⊙ g + b.
+#[inline(always)]
+pub(crate) fn normalize_row(x: &[f32], g: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    let (mean, r) = moments(x, eps);
+    for (((out, &x), &g), &b) in out.iter_mut().zip(x).zip(g).zip(b) {
+        *out = (x - mean) * r * g + b;
+    }
 }
 
 /// The width D of the last dimension, checked against the gain's and bias's.
@@ -90,19 +88,16 @@ impl CustomOp3 for Forward {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = width(l1, &[(l2, "gain"), (l3, "bias")])?;
         let (x, g, b) = (
-            elements(s1, l1, "input")?,
-            elements(s2, l2, "gain")?,
-            elements(s3, l3, "bias")?,
+            elements(s1, l1, OP, "input")?,
+            elements(s2, l2, OP, "gain")?,
+            elements(s3, l3, OP, "bias")?,
         );
         let mut y = vec![0f32; x.len()];
         vectorized(
             #[inline(always)]
             || {
                 for (row, out) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-                    let (mean, r) = moments(row, self.eps);
-                    for (((out, &x), &g), &b) in out.iter_mut().zip(row).zip(g).zip(b) {
-                        *out = (x - mean) * r * g + b;
-                    }
+                    normalize_row(row, g, b, self.eps, out);
                 }
             },
         );
@@ -132,17 +127,18 @@ impl CustomOp3 for Forward {
 /// The backward's per-row buffers. ∂L/∂g and ∂L/∂b sum over all rows: in f32 over blocks of
 /// rows (so the loop vectorizes), the blocks' sums in f64 (so thousands of rows lose no
 /// precision).
-struct BackwardScratch {
+pub(crate) struct BackwardScratch {
     normalized: Vec<f32>,
     u: Vec<f32>,
     block_gain: Vec<f32>,
     block_bias: Vec<f32>,
     grad_gain: Vec<f64>,
     grad_bias: Vec<f64>,
+    rows_in_block: usize,
 }
 
 impl BackwardScratch {
-    fn new(d: usize) -> Self {
+    pub(crate) fn new(d: usize) -> Self {
         BackwardScratch {
             normalized: vec![0.0; d],
             u: vec![0.0; d],
@@ -150,13 +146,14 @@ impl BackwardScratch {
             block_bias: vec![0.0; d],
             grad_gain: vec![0.0; d],
             grad_bias: vec![0.0; d],
+            rows_in_block: 0,
         }
     }
 
     /// One row: ∂L/∂x into `dx`, its terms of ∂L/∂g and ∂L/∂b into the block sums. Every slice
     /// is cut to the width first, so the loops run without bounds checks and vectorize.
     #[inline(always)]
-    fn row(&mut self, x: &[f32], dy: &[f32], g: &[f32], eps: f32, dx: &mut [f32]) {
+    pub(crate) fn row(&mut self, x: &[f32], dy: &[f32], g: &[f32], eps: f32, dx: &mut [f32]) {
         let d = self.u.len();
         let (x, dy, g, dx) = (&x[..d], &dy[..d], &g[..d], &mut dx[..d]);
         let (normalized, u) = (&mut self.normalized[..d], &mut self.u[..d]);
@@ -173,10 +170,21 @@ impl BackwardScratch {
         for k in 0..d {
             dx[k] = r * (u[k] - mean_u - normalized[k] * mean_ux);
         }
+        self.rows_in_block += 1;
+        if self.rows_in_block == GRADIENT_BLOCK_ROWS {
+            self.flush();
+        }
+    }
+
+    /// ∂L/∂g and ∂L/∂b over all rows seen.
+    pub(crate) fn finish(mut self) -> (Vec<f64>, Vec<f64>) {
+        self.flush();
+        (self.grad_gain, self.grad_bias)
     }
 
     /// Adds the block sums to the totals and starts a new block.
     fn flush(&mut self) {
+        self.rows_in_block = 0;
         for (blocks, totals) in [
             (&mut self.block_gain, &mut self.grad_gain),
             (&mut self.block_bias, &mut self.grad_bias),
@@ -205,9 +213,9 @@ impl CustomOp3 for Backward {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = width(l1, &[(l2, "gain")])?;
         let (x, g, dy) = (
-            elements(s1, l1, "input")?,
-            elements(s2, l2, "gain")?,
-            elements(s3, l3, "gradient")?,
+            elements(s1, l1, OP, "input")?,
+            elements(s2, l2, OP, "gain")?,
+            elements(s3, l3, OP, "gradient")?,
         );
         if dy.len() != x.len() {
             candle_core::bail!(
@@ -224,18 +232,15 @@ impl CustomOp3 for Backward {
             #[inline(always)]
             || {
                 let rows = x.chunks_exact(d).zip(dy.chunks_exact(d));
-                for (i, ((row, dy_row), dx)) in rows.zip(grad_x.chunks_exact_mut(d)).enumerate() {
+                for ((row, dy_row), dx) in rows.zip(grad_x.chunks_exact_mut(d)) {
                     scratch.row(row, dy_row, g, self.eps, dx);
-                    if (i + 1).is_multiple_of(GRADIENT_BLOCK_ROWS) {
-                        scratch.flush();
-                    }
                 }
             },
         );
-        scratch.flush();
+        let (grad_gain, grad_bias) = scratch.finish();
         for k in 0..d {
-            sums[k] = scratch.grad_gain[k] as f32;
-            sums[d + k] = scratch.grad_bias[k] as f32;
+            sums[k] = grad_gain[k] as f32;
+            sums[d + k] = grad_bias[k] as f32;
         }
         Ok((CpuStorage::F32(out), Shape::from_dims(&[rows + 2, d])))
     }

@@ -4,9 +4,12 @@
 //! them behind the same contract (`sim::Controller`).
 
 pub mod actor;
+mod cpu_storage;
+mod dense;
 mod error;
 mod gru;
 mod layer_norm;
+mod matrix;
 pub mod policy;
 mod random;
 pub mod rollout;

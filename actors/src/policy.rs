@@ -13,8 +13,9 @@
 //! concatenation of every parameter, row-major, in the order they are listed by
 //! [`ParamSet::names`] (actor first, then critic; within a network the layers in forward order,
 //! weight before bias). LayerNorm is relform's fused op with a backward (`layer_norm`; candle-nn's
-//! fused one has none, its composed one is slow), and so is the GRU over a whole sequence
-//! (`gru`: the recurrence and its backpropagation through time, each one op).
+//! fused one has none, its composed one is slow), and so are each hidden layer's Linear → ReLU →
+//! LayerNorm (`dense`) and the GRU over a whole sequence (`gru`: the recurrence and its
+//! backpropagation through time, each one op).
 
 use candle_core::{D, DType, Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};
@@ -269,14 +270,14 @@ impl Gru {
         })
     }
 
-    /// All states over a time-major sequence (`RecurrentNet::sequence`): the input projections
-    /// of every step in one product, then the recurrence as one fused op (`crate::gru`).
+    /// All states over a time-major sequence (`RecurrentNet::sequence`), as one fused op
+    /// (`crate::gru`).
     fn sequence(&self, x: &Tensor, h0: &Tensor, masks: &Tensor) -> candle_core::Result<Tensor> {
         crate::gru::gru_sequence(
-            &self.input.forward(x)?,
+            x,
             h0,
-            &self.recurrent.weight,
-            &self.recurrent.bias,
+            (&self.input.weight, &self.input.bias),
+            (&self.recurrent.weight, &self.recurrent.bias),
             masks,
         )
     }
@@ -354,7 +355,14 @@ impl RecurrentNet {
             .input_norm
             .forward(&x.broadcast_mul(&self.input_scale)?)?;
         for (linear, norm) in &self.layers {
-            y = norm.forward(&linear.forward(&y)?.relu()?)?;
+            y = crate::dense::dense_relu_norm(
+                &y,
+                &linear.weight,
+                &linear.bias,
+                &norm.gain,
+                &norm.bias,
+                LAYER_NORM_EPS,
+            )?;
         }
         if x.dim(0)? != steps * batch {
             candle_core::bail!(
