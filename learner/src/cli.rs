@@ -119,9 +119,11 @@ pub struct TrainArgs {
     /// A checkpoint every this many iterations (and at the end).
     #[arg(long, default_value_t = train::DEFAULT_CHECKPOINT_EVERY, conflicts_with = "resume")]
     pub checkpoint_every: u64,
-    /// Threads of the learner's network computations.
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
+    /// Learner threads (the actor's and the critic's updates run side by side on two).
+    /// Default: 2 in sync mode, where the actors are idle during the update (1 on a one-core
+    /// machine); 1 in async mode, where they are not.
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,

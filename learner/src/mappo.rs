@@ -223,19 +223,14 @@ pub struct UpdateTiming {
     /// Time-major sequence layouts and the recomputed GRU start states (a forward pass of both
     /// networks over the batch, without gradients).
     pub sequences_s: f64,
-    /// Actor and critic forward passes and the losses, all epochs.
+    /// Wall-clock seconds of all epochs' passes over the batch.
+    pub passes_s: f64,
+    /// Within the passes, summed over the two networks (which run side by side with two
+    /// learner threads, so these can add up to more than `passes_s`): forward passes and
+    /// losses, backpropagation, and gradient norms, clipping and Adam.
     pub forward_s: f64,
-    /// Backpropagation, all epochs.
     pub backward_s: f64,
-    /// Gradient norms, clipping and Adam, all epochs.
     pub optimizer_s: f64,
-}
-
-impl UpdateTiming {
-    /// Seconds of the epochs' passes: forward, backward and optimizer.
-    pub fn passes_s(&self) -> f64 {
-        self.forward_s + self.backward_s + self.optimizer_s
-    }
 }
 
 /// The learner's side of training: networks, optimizers, value normalizer.
@@ -306,6 +301,7 @@ impl Mappo {
         let mut order: Vec<usize> = (0..batch.sequences / slots).collect();
         let per_minibatch = order.len().div_ceil(c.minibatches);
         let mut passes = 0usize;
+        let started = Instant::now();
         for _ in 0..c.epochs {
             if c.minibatches > 1 {
                 order.shuffle(rng);
@@ -327,6 +323,7 @@ impl Mappo {
                 passes += 1;
             }
         }
+        timing.passes_s = started.elapsed().as_secs_f64();
         let n = passes as f64;
         stats.policy_loss /= n;
         stats.value_loss /= n;
@@ -541,89 +538,44 @@ impl Mappo {
         Ok(batch)
     }
 
-    /// Steps 4–5 on one minibatch.
+    /// Steps 4–5 on one minibatch, in two halves: the actor's (policy loss and entropy) and the
+    /// critic's (value loss). Their parameters are disjoint, so each half backpropagates its own
+    /// loss and steps its own Adam — the gradients are those of the summed loss — and with two
+    /// learner threads (rayon's pool) the halves run side by side.
     fn minibatch_step(
         &mut self,
         mb: &Minibatch,
         iteration: u64,
         timing: &mut UpdateTiming,
     ) -> Result<Pass, UpdateError> {
-        let started = Instant::now();
-        let c = &self.config;
-        let (eps, active, n) = (c.clip as f64, &mb.active, mb.active_count as f64);
-        let masked_mean =
-            |x: &Tensor| -> candle_core::Result<Tensor> { (x * active)?.sum_all()? / n };
-
-        let (logits, _) = self
-            .net
-            .actor_sequence(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
-        let log_probs = log_softmax(&logits)?;
-        let new_log_prob = log_probs.gather(&mb.actions, D::Minus1)?;
-        let entropy = (log_probs.exp()? * &log_probs)?
-            .sum_keepdim(D::Minus1)?
-            .neg()?;
-        let log_ratio = (&new_log_prob - &mb.old_log_probs)?;
-        let ratio = log_ratio.exp()?;
-        let surrogate = (&ratio * &mb.advantages)?;
-        let clipped = (ratio.clamp(1.0 - eps, 1.0 + eps)? * &mb.advantages)?;
-        let policy_loss = masked_mean(&surrogate.minimum(&clipped)?)?.neg()?;
-        let entropy_mean = masked_mean(&entropy)?;
-
-        let (values, _) =
-            self.net
-                .critic_sequence(&mb.shared_obs, &mb.critic_h0, &mb.masks, mb.steps)?;
-        let values_clipped = (&mb.old_values + (&values - &mb.old_values)?.clamp(-eps, eps)?)?;
-        let delta = c.huber_delta as f64;
-        let value_loss = masked_mean(
-            &huber(&(&mb.targets - &values)?, delta)?
-                .maximum(&huber(&(&mb.targets - &values_clipped)?, delta)?)?,
-        )?;
-
-        let loss = ((&policy_loss - (&entropy_mean * c.entropy_coef as f64)?)?
-            + (&value_loss * c.value_loss_coef as f64)?)?;
-        let scalar = |t: &Tensor| t.to_scalar::<f32>().map(|x| x as f64);
-        let (pl, vl, ent) = (
-            scalar(&policy_loss)?,
-            scalar(&value_loss)?,
-            scalar(&entropy_mean)?,
+        let Mappo {
+            config,
+            net,
+            actor_adam,
+            critic_adam,
+            actor_vars,
+            critic_vars,
+            ..
+        } = self;
+        let (config, net) = (&*config, &*net);
+        let (actor, critic) = rayon::join(
+            || Half::Actor.step(config, net, actor_adam, actor_vars, mb, iteration),
+            || Half::Critic.step(config, net, critic_adam, critic_vars, mb, iteration),
         );
-        for (tensor, x) in [("policy loss", pl), ("value loss", vl), ("entropy", ent)] {
-            if !x.is_finite() {
-                return Err(not_finite(iteration, tensor, &x.to_string()));
-            }
+        let (actor, critic) = (actor?, critic?);
+        for half in [&actor, &critic] {
+            timing.forward_s += half.timing.forward_s;
+            timing.backward_s += half.timing.backward_s;
+            timing.optimizer_s += half.timing.optimizer_s;
         }
-        // Diagnostics: the k3 estimator of KL(π_old ‖ π) (Schulman 2020), the clipped share.
-        let approx_kl = scalar(&masked_mean(&((&ratio - 1.0)? - &log_ratio)?)?)?;
-        let outside = ((&ratio - 1.0)?.abs()?.gt(eps)?.to_dtype(DType::F32))?;
-        let clip_fraction = scalar(&masked_mean(&outside)?)?;
-        timing.forward_s += started.elapsed().as_secs_f64();
-        let started = Instant::now();
-        let grads = loss.backward()?;
-        timing.backward_s += started.elapsed().as_secs_f64();
-        let started = Instant::now();
-        let norm_actor = gradient_norm(&grads, &self.actor_vars)?;
-        let norm_critic = gradient_norm(&grads, &self.critic_vars)?;
-        for (tensor, x) in [
-            ("actor gradient", norm_actor),
-            ("critic gradient", norm_critic),
-        ] {
-            if !x.is_finite() {
-                return Err(not_finite(iteration, tensor, &format!("norm {x}")));
-            }
-        }
-        self.actor_adam
-            .step(&grads, clip_factor(norm_actor, c.max_grad_norm))?;
-        self.critic_adam
-            .step(&grads, clip_factor(norm_critic, c.max_grad_norm))?;
-        timing.optimizer_s += started.elapsed().as_secs_f64();
         Ok(Pass {
-            policy_loss: pl,
-            value_loss: vl,
-            entropy: ent,
-            approx_kl,
-            clip_fraction,
-            grad_norm_actor: norm_actor,
-            grad_norm_critic: norm_critic,
+            policy_loss: actor.losses[0],
+            entropy: actor.losses[1],
+            approx_kl: actor.losses[2],
+            clip_fraction: actor.losses[3],
+            value_loss: critic.losses[0],
+            grad_norm_actor: actor.grad_norm,
+            grad_norm_critic: critic.grad_norm,
         })
     }
 
@@ -788,6 +740,105 @@ struct Pass {
     clip_fraction: f64,
     grad_norm_actor: f64,
     grad_norm_critic: f64,
+}
+
+/// One network's share of a minibatch step.
+#[derive(Clone, Copy)]
+enum Half {
+    Actor,
+    Critic,
+}
+
+/// What a half reports: its losses and diagnostics (actor: policy loss, entropy, approximate
+/// KL, clip fraction; critic: value loss), its pre-clip gradient norm and its time by phase.
+struct HalfPass {
+    losses: Vec<f64>,
+    grad_norm: f64,
+    timing: UpdateTiming,
+}
+
+impl Half {
+    fn step(
+        self,
+        c: &MappoConfig,
+        net: &ActorCritic,
+        adam: &mut Adam,
+        vars: &[Var],
+        mb: &Minibatch,
+        iteration: u64,
+    ) -> Result<HalfPass, UpdateError> {
+        let mut timing = UpdateTiming::default();
+        let started = Instant::now();
+        let (eps, active, n) = (c.clip as f64, &mb.active, mb.active_count as f64);
+        let masked_mean =
+            |x: &Tensor| -> candle_core::Result<Tensor> { (x * active)?.sum_all()? / n };
+        let scalar = |t: &Tensor| t.to_scalar::<f32>().map(|x| x as f64);
+        let (loss, losses) = match self {
+            Half::Actor => {
+                let (logits, _) = net.actor_sequence(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
+                let log_probs = log_softmax(&logits)?;
+                let new_log_prob = log_probs.gather(&mb.actions, D::Minus1)?;
+                let entropy = (log_probs.exp()? * &log_probs)?
+                    .sum_keepdim(D::Minus1)?
+                    .neg()?;
+                let log_ratio = (&new_log_prob - &mb.old_log_probs)?;
+                let ratio = log_ratio.exp()?;
+                let surrogate = (&ratio * &mb.advantages)?;
+                let clipped = (ratio.clamp(1.0 - eps, 1.0 + eps)? * &mb.advantages)?;
+                let policy_loss = masked_mean(&surrogate.minimum(&clipped)?)?.neg()?;
+                let entropy_mean = masked_mean(&entropy)?;
+                let (pl, ent) = (scalar(&policy_loss)?, scalar(&entropy_mean)?);
+                for (tensor, x) in [("policy loss", pl), ("entropy", ent)] {
+                    if !x.is_finite() {
+                        return Err(not_finite(iteration, tensor, &x.to_string()));
+                    }
+                }
+                // Diagnostics: the k3 estimator of KL(π_old ‖ π) (Schulman 2020), the
+                // clipped share.
+                let approx_kl = scalar(&masked_mean(&((&ratio - 1.0)? - &log_ratio)?)?)?;
+                let outside = ((&ratio - 1.0)?.abs()?.gt(eps)?.to_dtype(DType::F32))?;
+                let clip_fraction = scalar(&masked_mean(&outside)?)?;
+                let loss = (&policy_loss - (&entropy_mean * c.entropy_coef as f64)?)?;
+                (loss, vec![pl, ent, approx_kl, clip_fraction])
+            }
+            Half::Critic => {
+                let (values, _) =
+                    net.critic_sequence(&mb.shared_obs, &mb.critic_h0, &mb.masks, mb.steps)?;
+                let values_clipped =
+                    (&mb.old_values + (&values - &mb.old_values)?.clamp(-eps, eps)?)?;
+                let delta = c.huber_delta as f64;
+                let value_loss = masked_mean(
+                    &huber(&(&mb.targets - &values)?, delta)?
+                        .maximum(&huber(&(&mb.targets - &values_clipped)?, delta)?)?,
+                )?;
+                let vl = scalar(&value_loss)?;
+                if !vl.is_finite() {
+                    return Err(not_finite(iteration, "value loss", &vl.to_string()));
+                }
+                ((&value_loss * c.value_loss_coef as f64)?, vec![vl])
+            }
+        };
+        timing.forward_s += started.elapsed().as_secs_f64();
+        let started = Instant::now();
+        let grads = loss.backward()?;
+        timing.backward_s += started.elapsed().as_secs_f64();
+        let started = Instant::now();
+        let grad_norm = gradient_norm(&grads, vars)?;
+        if !grad_norm.is_finite() {
+            let tensor = match self {
+                Half::Actor => "actor gradient",
+                Half::Critic => "critic gradient",
+            };
+            return Err(not_finite(iteration, tensor, &format!("norm {grad_norm}")));
+        }
+        adam.step(&grads, clip_factor(grad_norm, c.max_grad_norm))?;
+        timing.optimizer_s += started.elapsed().as_secs_f64();
+        Ok(HalfPass {
+            losses,
+            grad_norm,
+            timing,
+        })
+    }
 }
 
 fn finite(xs: &[f32]) -> bool {

@@ -31,7 +31,7 @@ use crate::cli::{ActorLaunch, TrainArgs};
 use crate::curriculum::{Curriculum, CurriculumPlan, MAX_LEVEL};
 use crate::mappo::{Mappo, MappoConfig};
 use crate::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
-use crate::run_config::{RolloutConfig, RolloutMode, RunConfig, TrainFile};
+use crate::run_config::{RolloutConfig, RolloutMode, RunConfig, TrainFile, default_actors};
 use crate::simulate::load_config;
 use crate::transport::{ActorCommand, Transport, TransportSettings};
 
@@ -46,7 +46,6 @@ const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
 /// Runs `relform train`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
-    set_network_threads(args.threads);
     let (config, resumed, run_dir) = match &args.resume {
         Some(dir) => {
             let ckpt = Checkpoint::load(dir)?;
@@ -74,18 +73,24 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             (fresh_config(args)?, None, run_dir)
         }
     };
+    set_network_threads(args.threads.unwrap_or(match config.rollout.mode {
+        RolloutMode::Sync => default_actors().min(2),
+        RolloutMode::Async => 1,
+    }));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     std::fs::write(run_dir.join("config.toml"), config.to_toml()?)?;
     Trainer::new(config, resumed, run_dir, !args.no_progress)?.train()
 }
 
-/// candle's matrix products and element-wise pools read these at first use: set them before.
+/// The learner's threads: rayon's pool, in which the actor's and the critic's halves of each
+/// minibatch step run side by side (`mappo`). candle's own pools stay at one thread, so the two
+/// halves do not oversubscribe the cores. Both pools read these at first use: set them before.
 fn set_network_threads(threads: usize) {
-    let n = threads.max(1).to_string();
-    // SAFETY: called at the start of the command, before this process starts any thread.
+    // SAFETY: called before this process starts any thread (loading configurations and
+    // checkpoints starts none).
     unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", &n);
-        std::env::set_var("CANDLE_NUM_THREADS", &n);
+        std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
 }
 
@@ -375,7 +380,7 @@ impl Trainer {
                     collect_s,
                     update_s,
                     learner_samples_per_s: (update.samples * update.passes) as f64
-                        / update.timing.passes_s(),
+                        / update.timing.passes_s,
                     timing: update.timing,
                 };
                 self.metrics.write(&m)?;

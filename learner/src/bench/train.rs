@@ -153,6 +153,7 @@ fn run_one(
         timing: UpdateTiming {
             gae_s: median_of(&|m| m.timing.gae_s),
             sequences_s: median_of(&|m| m.timing.sequences_s),
+            passes_s: median_of(&|m| m.timing.passes_s),
             forward_s: median_of(&|m| m.timing.forward_s),
             backward_s: median_of(&|m| m.timing.backward_s),
             optimizer_s: median_of(&|m| m.timing.optimizer_s),

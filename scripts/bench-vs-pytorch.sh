@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Times relform's learner side by side with PyTorch training the same actor and critic the same
+# way (same shapes, masks, losses, clip and Adam; scripts/peers/bench_train_torch.py) on this
+# machine, in one run, and prints JSON lines plus the Markdown table of docs/BENCHMARKS.md.
+#
+# torch is installed from PyPI into a throwaway virtualenv (a few GB). Set TORCH_VENV to an
+# existing virtualenv with torch to reuse one; ITERATIONS sets relform's iterations per figure.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+venv="${TORCH_VENV:-}"
+if [ -z "$venv" ]; then
+  scratch="$(mktemp -d)"
+  trap 'rm -rf "$scratch"' EXIT
+  venv="$scratch/venv"
+fi
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet --upgrade pip
+  "$venv/bin/pip" install --quiet torch
+fi
+
+cargo build --release --quiet -p learner
+"$venv/bin/python" scripts/peers/bench_vs_pytorch.py --relform target/release/relform \
+  --iterations "${ITERATIONS:-6}"
