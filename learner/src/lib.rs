@@ -8,8 +8,9 @@
 
 /// mimalloc instead of glibc's allocator in every program built on this crate (`relform` and
 /// the test binary alike): the learner's tensors are larger than glibc's mmap threshold, so
-/// glibc maps and page-faults fresh memory for nearly every op of an update (an update took
-/// 7.8 s with glibc, 6.3 s with mimalloc, on 12 800 samples × 10 epochs).
+/// glibc maps and page-faults fresh memory for nearly every op of an update. The `mimalloc`
+/// feature (on by default) selects it; docs/BENCHMARKS.md has the two side by side.
+#[cfg(feature = "mimalloc")]
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
