@@ -176,9 +176,8 @@ impl Sequence {
         let (b, h) = (self.batch, self.hidden);
         let (rows, width) = (self.masks.len(), h + 1);
         // g = x Wᵀ + b for all steps at once: each row starts as b, the product is added.
-        let mut gx: Vec<f32> = (0..rows)
-            .flat_map(|_| (0..3 * h).map(|k| parameters.input_bias(k)))
-            .collect();
+        let bias: Vec<f32> = (0..3 * h).map(|k| parameters.input_bias(k)).collect();
+        let mut gx = bias.repeat(rows);
         product(
             MatMut::from_row_major_slice_mut(&mut gx, rows, 3 * h),
             Accum::Add,
