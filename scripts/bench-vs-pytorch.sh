@@ -4,7 +4,8 @@
 # machine, in one run, and prints JSON lines plus the Markdown table of docs/BENCHMARKS.md.
 #
 # torch is installed from PyPI into a throwaway virtualenv (a few GB). Set TORCH_VENV to an
-# existing virtualenv with torch to reuse one; ITERATIONS sets relform's iterations per figure.
+# existing virtualenv with torch to reuse one; ITERATIONS sets relform's iterations per figure,
+# ROUNDS the interleaved rounds whose medians the table gives.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,4 +23,4 @@ fi
 
 cargo build --release --quiet -p learner
 "$venv/bin/python" scripts/peers/bench_vs_pytorch.py --relform target/release/relform \
-  --iterations "${ITERATIONS:-6}"
+  --iterations "${ITERATIONS:-6}" --rounds "${ROUNDS:-5}"
