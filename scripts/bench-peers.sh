@@ -8,17 +8,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-venv="${PEER_VENV:-}"
-if [ -z "$venv" ]; then
-  scratch="$(mktemp -d)"
-  trap 'rm -rf "$scratch"' EXIT
-  venv="$scratch/venv"
-fi
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet --upgrade pip
-  "$venv/bin/pip" install --quiet mpe2==1.1.1 vmas==1.5.2 jaxmarl==0.2.0 jax torch
-fi
+source scripts/peers/venv.sh
+peer_venv "${PEER_VENV:-}" mpe2==1.1.1 vmas==1.5.2 jaxmarl==0.2.0 jax torch
 
 cargo build --release --quiet -p learner
 "$venv/bin/python" scripts/peers/bench_peers.py --relform target/release/relform

@@ -9,17 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-venv="${TORCH_VENV:-}"
-if [ -z "$venv" ]; then
-  scratch="$(mktemp -d)"
-  trap 'rm -rf "$scratch"' EXIT
-  venv="$scratch/venv"
-fi
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet --upgrade pip
-  "$venv/bin/pip" install --quiet torch
-fi
+source scripts/peers/venv.sh
+peer_venv "${TORCH_VENV:-}" torch
 
 cargo build --release --quiet -p learner
 "$venv/bin/python" scripts/peers/bench_vs_pytorch.py --relform target/release/relform \

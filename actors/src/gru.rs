@@ -496,6 +496,7 @@ impl CustomOp3 for Backward<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::op_checks::{assert_close, assert_finite_differences, assert_same_gradients};
     use candle_core::{D, DType, Device, Var};
     use rand::{RngExt, SeedableRng};
     use rand_pcg::Pcg64Mcg;
@@ -615,20 +616,6 @@ mod tests {
         }
     }
 
-    fn values(t: &Tensor) -> Vec<f32> {
-        t.flatten_all().unwrap().to_vec1().unwrap()
-    }
-
-    fn assert_close(a: &[f32], b: &[f32], tolerance: f32, what: &str) {
-        assert_eq!(a.len(), b.len(), "{what}");
-        for (k, (x, y)) in a.iter().zip(b).enumerate() {
-            assert!(
-                (x - y).abs() <= tolerance * (1.0 + y.abs()),
-                "{what}[{k}]: {x} vs {y}"
-            );
-        }
-    }
-
     #[test]
     fn matches_the_composed_gru_forward_and_every_gradient() {
         // Odd batches and widths, a single step, and chunks with resets inside.
@@ -641,54 +628,21 @@ mod tests {
             let c = case(steps, batch, hidden, inputs, seed);
             let (fused, reference) = (c.fused(), composed(&c));
             let shape = format!("T {steps}, B {batch}, H {hidden}, I {inputs}");
-            assert_close(
-                &values(&fused),
-                &values(&reference),
-                1e-5,
-                &format!("states ({shape})"),
+            assert_close(&fused, &reference, 1e-5, &format!("states ({shape})"));
+            assert_same_gradients(
+                &c.loss(&fused),
+                &c.loss(&reference),
+                &c.vars(),
+                1e-4,
+                &shape,
             );
-            let (gf, gr) = (
-                c.loss(&fused).backward().unwrap(),
-                c.loss(&reference).backward().unwrap(),
-            );
-            for (var, what) in c.vars() {
-                assert_close(
-                    &values(gf.get(var.as_tensor()).unwrap()),
-                    &values(gr.get(var.as_tensor()).unwrap()),
-                    1e-4,
-                    &format!("{what} ({shape})"),
-                );
-            }
         }
     }
 
     #[test]
     fn gradients_match_finite_differences() {
         let c = case(5, 3, 4, 6, 7);
-        let grads = c.loss(&c.fused()).backward().unwrap();
-        let eps = 1e-2f32;
-        for (var, what) in c.vars() {
-            let analytic = values(grads.get(var.as_tensor()).unwrap());
-            let original = values(var.as_tensor());
-            // A spread of elements of each input.
-            for k in (0..original.len()).step_by(original.len().div_ceil(7)) {
-                let loss_at = |delta: f32| {
-                    let mut v = original.clone();
-                    v[k] += delta;
-                    var.set(&Tensor::from_vec(v, var.shape(), var.device()).unwrap())
-                        .unwrap();
-                    c.loss(&c.fused()).to_scalar::<f32>().unwrap() as f64
-                };
-                let numeric = ((loss_at(eps) - loss_at(-eps)) / (2.0 * eps as f64)) as f32;
-                var.set(&Tensor::from_vec(original.clone(), var.shape(), var.device()).unwrap())
-                    .unwrap();
-                assert!(
-                    (numeric - analytic[k]).abs() <= 2e-2 * (1.0 + analytic[k].abs()),
-                    "{what}[{k}]: finite difference {numeric}, backward {}",
-                    analytic[k]
-                );
-            }
-        }
+        assert_finite_differences(|| c.loss(&c.fused()), &c.vars(), 7, 2e-2);
     }
 
     #[test]
@@ -738,6 +692,6 @@ mod tests {
         )
         .unwrap();
         assert!(!detached.track_op());
-        assert_close(&values(&detached), &values(&c.fused()), 0.0, "states");
+        assert_close(&detached, &c.fused(), 0.0, "states");
     }
 }

@@ -249,21 +249,8 @@ impl CustomOp3 for Backward {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::op_checks::{assert_close, assert_same_gradients};
     use candle_core::{DType, Device, Var};
-
-    fn close(a: &Tensor, b: &Tensor, tolerance: f32, what: &str) {
-        let (a, b) = (
-            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-        );
-        assert_eq!(a.len(), b.len(), "{what}");
-        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
-            assert!(
-                (x - y).abs() <= tolerance * (1.0 + y.abs()),
-                "{what}[{k}]: {x} vs {y}"
-            );
-        }
-    }
 
     #[test]
     fn matches_the_composed_layer_norm_forward_and_backward() {
@@ -278,24 +265,10 @@ mod tests {
         let reference =
             candle_nn::ops::layer_norm_slow(x.as_tensor(), g.as_tensor(), b.as_tensor(), 1e-5)
                 .unwrap();
-        close(&fused, &reference, 1e-5, "y");
-        let grads = |y: &Tensor| {
-            (y * &weights)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap()
-        };
-        let (gf, gr) = (grads(&fused), grads(&reference));
-        for (var, what) in [(&x, "∂x"), (&g, "∂g"), (&b, "∂b")] {
-            close(
-                gf.get(var.as_tensor()).unwrap(),
-                gr.get(var.as_tensor()).unwrap(),
-                1e-4,
-                what,
-            );
-        }
+        assert_close(&fused, &reference, 1e-5, "y");
+        let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
+        let vars = [(&x, "∂x"), (&g, "∂g"), (&b, "∂b")];
+        assert_same_gradients(&loss(&fused), &loss(&reference), &vars, 1e-4, "150 × 19");
     }
 
     #[test]

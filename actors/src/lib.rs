@@ -10,6 +10,8 @@ mod error;
 mod gru;
 mod layer_norm;
 mod matrix;
+#[cfg(test)]
+mod op_checks;
 pub mod policy;
 mod random;
 pub mod rollout;

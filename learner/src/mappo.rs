@@ -16,8 +16,11 @@
 //!    ρ = π(a|o) / π_old(a|o), Â advantages normalized over active agents, G̃ = (G − μ) / σ,
 //!    V_clip = Ṽ_old + clip(V − Ṽ_old, ±ε), ℓ the Huber loss of width δ. Every expectation is a
 //!    mean over the samples whose agent is active (death masks), and nothing else.
-//! 5. **Gradients**: one backward pass; actor and critic each have their gradient clipped to a
-//!    global L2 norm (PyTorch's `clip_grad_norm_`) and their own Adam, as in the reference.
+//! 5. **Gradients**: actor and critic each have their gradient clipped to a global L2 norm
+//!    (PyTorch's `clip_grad_norm_`) and their own Adam, as in the reference. Their parameters
+//!    are disjoint, so L splits into the actor's terms and the critic's, each backpropagated on
+//!    its own — the same gradients as one backward pass of L — and with two learner threads the
+//!    two halves run side by side.
 
 use candle_core::{D, DType, Device, Tensor, Var};
 use rand::seq::SliceRandom;
