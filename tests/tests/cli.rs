@@ -200,6 +200,60 @@ mod bench {
     }
 
     #[test]
+    fn bench_train_reports_real_training_runs_with_their_profile() {
+        let out = relform()
+            .args([
+                "bench",
+                "train",
+                "--actors",
+                "1",
+                "--threads",
+                "1,2",
+                "--iterations",
+                "2",
+                "--envs-per-actor",
+                "2",
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 2, "one line per thread count");
+        for (l, threads) in lines.iter().zip([1, 2]) {
+            assert_eq!(l["actors"], 1);
+            assert_eq!(l["threads"], threads);
+            // 2 envs × 100-step chunks × 4 agents.
+            assert_eq!(l["samples_per_iteration"], 800);
+            assert_eq!(l["iterations_measured"], 1);
+            for key in [
+                "env_steps_per_s",
+                "learner_samples_per_s",
+                "collect_s",
+                "passes_s",
+                "forward_s",
+                "backward_s",
+                "optimizer_s",
+            ] {
+                assert!(l[key].as_f64().unwrap() > 0.0, "`{key}` in {l}");
+            }
+        }
+        let out = relform()
+            .args(["bench", "train", "--iterations", "1"])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--iterations 1"));
+    }
+
+    #[test]
     fn bench_transport_prints_both_transports_and_the_rollout_share() {
         let out = relform()
             .args([

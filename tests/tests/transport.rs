@@ -114,9 +114,18 @@ fn three_actors_deliver_chunks_equal_to_a_single_process_run_of_the_same_seeds()
     let weights = weights_of(&reference);
     sut.publish_weights(0, &weights, &[]).unwrap();
 
-    // 100 chunks from 3 actors, compared byte for byte with this process's own collectors.
+    // At least 20 chunks from each of 3 actors (however the two cores schedule them), compared
+    // byte for byte with this process's own collectors.
     let mut received: BTreeMap<(u32, u64), Vec<u8>> = BTreeMap::new();
-    while received.len() < 100 {
+    let delivered =
+        |r: &BTreeMap<(u32, u64), Vec<u8>>, actor: u32| r.range((actor, 0)..(actor + 1, 0)).count();
+    while (0..3).any(|actor| delivered(&received, actor) < 20) {
+        assert!(
+            received.len() < 1000,
+            "after {} chunks, some actor has delivered fewer than 20: {:?}",
+            received.len(),
+            (0..3).map(|a| delivered(&received, a)).collect::<Vec<_>>()
+        );
         let batch = sut.collect(10, TIMEOUT).unwrap();
         for v in batch.views().unwrap() {
             assert_eq!(v.header.run_id, run_id);
@@ -132,11 +141,6 @@ fn three_actors_deliver_chunks_equal_to_a_single_process_run_of_the_same_seeds()
         let mut local = local_collector(&l, actor);
         local.policy().params.read_flat(&weights).unwrap();
         let mine: Vec<_> = received.range((actor, 0)..(actor + 1, 0)).collect();
-        assert!(
-            mine.len() >= 20,
-            "actor {actor} delivered {} chunks",
-            mine.len()
-        );
         for (i, ((_, seq), bytes)) in mine.into_iter().enumerate() {
             assert_eq!(
                 *seq, i as u64,
