@@ -135,7 +135,12 @@ fn run_one(
     let agents = config.sim.agents;
     let shape = PolicyShape::of(&WorldParams::new(config.sim)?);
     let lines = metrics::read(&run_dir.join("metrics.jsonl"))?;
-    let measured = &lines[1..];
+    let Some(measured) = lines.get(1..).filter(|m| !m.is_empty()) else {
+        bail!(
+            "relform train ({actors} actors, {threads} threads) wrote {} metrics lines; at least 2 are needed",
+            lines.len()
+        );
+    };
     let median_of = |f: &dyn Fn(&IterationMetrics) -> f64| median(measured.iter().map(f).collect());
     Ok(TrainBenchLine {
         actors,
