@@ -7,7 +7,7 @@
 //! |---------------|---------|--------------------------------|-----------------------------|
 //! | `obs`         | f32     | N_max · width                  | `ObsLayout::width()` floats |
 //! | `shared_obs`  | f32     | N_max · shared_width           | `ObsLayout::shared_width()` |
-//! | `rewards`     | f32     | N_max                          | `World::learning_reward`: the team mean r (default) or r_i |
+//! | `rewards`     | f32     | N_max                          | `World::learning_rewards`: the team mean r (default) or r_i |
 //! | `active`      | u8      | N_max                          | 1 present, 0 absent         |
 //! | `dones`       | u8      | 1                              | [`Done`] as u8              |
 //!
@@ -208,9 +208,7 @@ impl VecEnv {
                 )| {
                     let n = world.agents();
                     let outcome = world.step(&actions[..n], e)?;
-                    for (i, r) in rewards.iter_mut().enumerate() {
-                        *r = if i < n { world.learning_reward(i) } else { 0.0 };
-                    }
+                    world.learning_rewards(rewards);
                     *done = match outcome {
                         StepOutcome::Running => Done::Running,
                         StepOutcome::Terminated => Done::Terminated,

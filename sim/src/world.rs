@@ -745,18 +745,21 @@ impl World {
         self.rewards[i]
     }
 
-    /// The reward agent i learns from after the last step: the mean total over the active
-    /// agents when `reward.shared` (the team's), else its own total; 0 for an absent agent.
-    pub fn learning_reward(&self, i: usize) -> f32 {
-        if !self.is_active(i) {
-            return 0.0;
+    /// The rewards the agents learn from after the last step, one per slot of `out`: the mean
+    /// total over the active agents when `reward.shared` (the team's), else each agent's own
+    /// total; 0 for an absent or disconnected slot. The team mean is computed once per call.
+    pub fn learning_rewards(&self, out: &mut [f32]) {
+        let agents = self.vehicles.len();
+        let own = |i: usize| (i < agents && self.is_active(i)).then(|| self.rewards[i].total);
+        let team = self.params.config.reward.shared.then(|| {
+            let (sum, n) = (0..agents)
+                .filter_map(own)
+                .fold((0.0, 0), |(s, n), r| (s + r, n + 1));
+            sum / n as f32
+        });
+        for (i, r) in out.iter_mut().enumerate() {
+            *r = own(i).map_or(0.0, |total| team.unwrap_or(total));
         }
-        if !self.params.config.reward.shared {
-            return self.rewards[i].total;
-        }
-        let active = (0..self.vehicles.len()).filter(|&j| self.is_active(j));
-        let (sum, n) = active.fold((0.0, 0), |(s, n), j| (s + self.rewards[j].total, n + 1));
-        sum / n as f32
     }
 
     /// Agent i's collisions in the last step.

@@ -271,12 +271,11 @@ fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
         world.step(&[1, 1, 0, 1], 0).unwrap();
         let totals: Vec<f32> = (0..4).map(|i| world.reward(i).total).collect();
         let mean = totals.iter().sum::<f32>() / 4.0;
+        let mut learned = [0f32; 4];
+        world.learning_rewards(&mut learned);
         for (i, total) in totals.iter().enumerate() {
             let expected = if shared { mean } else { *total };
-            assert!(
-                (world.learning_reward(i) - expected).abs() < 1e-6,
-                "agent {i}"
-            );
+            assert!((learned[i] - expected).abs() < 1e-6, "agent {i}");
         }
         assert!(totals[0] != totals[2], "the agents' own rewards differ");
     }
