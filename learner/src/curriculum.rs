@@ -94,15 +94,8 @@ impl CurriculumPlan {
             }
         };
         match self {
-            CurriculumPlan::Adaptive(r) => fits(r.max_level, "max_level")?,
-            CurriculumPlan::Fixed(s) => {
-                for (level, _) in s {
-                    fits(*level, "level")?;
-                }
-            }
-        }
-        match self {
             CurriculumPlan::Adaptive(r) => {
+                fits(r.max_level, "max_level")?;
                 if !(r.epsilon.is_finite()) {
                     return Err(format!(
                         "curriculum epsilon = {}: must be finite",
@@ -112,16 +105,10 @@ impl CurriculumPlan {
                 if r.window == 0 {
                     return Err("curriculum window = 0: must be ≥ 1".into());
                 }
-                if r.max_level > MAX_LEVEL {
-                    return Err(format!(
-                        "curriculum max_level = {}: must be ≤ {MAX_LEVEL}",
-                        r.max_level
-                    ));
-                }
                 Ok(())
             }
             CurriculumPlan::Fixed(s) if s.is_empty() => Err("curriculum schedule is empty".into()),
-            CurriculumPlan::Fixed(_) => Ok(()),
+            CurriculumPlan::Fixed(s) => s.iter().try_for_each(|&(level, _)| fits(level, "level")),
         }
     }
 }

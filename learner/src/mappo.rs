@@ -211,8 +211,6 @@ pub struct UpdateStats {
     pub popart_std: f64,
     /// Agent samples (active or not) in the batch.
     pub samples: usize,
-    /// Full passes over the batch (epochs; each pass covers every minibatch once).
-    pub passes: usize,
     pub timing: UpdateTiming,
 }
 
@@ -289,7 +287,6 @@ impl Mappo {
         let mut stats = UpdateStats {
             explained_variance: batch.explained_variance,
             samples: batch.samples,
-            passes: c.epochs,
             ..UpdateStats::default()
         };
         let (mean, std) = self.normalizer.stats();
@@ -315,14 +312,16 @@ impl Mappo {
                     .flat_map(|&e| e * slots..(e + 1) * slots)
                     .collect();
                 let mb = batch.select(&group, &targets, &old_values)?;
-                let pass = self.minibatch_step(&mb, iteration, &mut timing)?;
-                stats.policy_loss += pass.policy_loss;
-                stats.value_loss += pass.value_loss;
-                stats.entropy += pass.entropy;
-                stats.approx_kl += pass.approx_kl;
-                stats.clip_fraction += pass.clip_fraction;
-                stats.grad_norm_actor += pass.grad_norm_actor;
-                stats.grad_norm_critic += pass.grad_norm_critic;
+                // Each half fills its own figures; the other's are zero.
+                for pass in self.minibatch_step(&mb, iteration, &mut timing)? {
+                    stats.policy_loss += pass.policy_loss;
+                    stats.value_loss += pass.value_loss;
+                    stats.entropy += pass.entropy;
+                    stats.approx_kl += pass.approx_kl;
+                    stats.clip_fraction += pass.clip_fraction;
+                    stats.grad_norm_actor += pass.grad_norm_actor;
+                    stats.grad_norm_critic += pass.grad_norm_critic;
+                }
                 passes += 1;
             }
         }
@@ -550,7 +549,7 @@ impl Mappo {
         mb: &Minibatch,
         iteration: u64,
         timing: &mut UpdateTiming,
-    ) -> Result<Pass, UpdateError> {
+    ) -> Result<[Pass; 2], UpdateError> {
         let Mappo {
             config,
             net,
@@ -565,21 +564,13 @@ impl Mappo {
             || Half::Actor.step(config, net, actor_adam, actor_vars, mb, iteration),
             || Half::Critic.step(config, net, critic_adam, critic_vars, mb, iteration),
         );
-        let (actor, critic) = (actor?, critic?);
-        for half in [&actor, &critic] {
-            timing.forward_s += half.timing.forward_s;
-            timing.backward_s += half.timing.backward_s;
-            timing.optimizer_s += half.timing.optimizer_s;
+        let halves = [actor?, critic?];
+        for (_, half) in &halves {
+            timing.forward_s += half.forward_s;
+            timing.backward_s += half.backward_s;
+            timing.optimizer_s += half.optimizer_s;
         }
-        Ok(Pass {
-            policy_loss: actor.losses[0],
-            entropy: actor.losses[1],
-            approx_kl: actor.losses[2],
-            clip_fraction: actor.losses[3],
-            value_loss: critic.losses[0],
-            grad_norm_actor: actor.grad_norm,
-            grad_norm_critic: critic.grad_norm,
-        })
+        Ok(halves.map(|(pass, _)| pass))
     }
 
     /// Every critic's (head weight, head bias): one, or one per slot with separated policies.
@@ -735,6 +726,7 @@ impl Batch {
 }
 
 /// One minibatch's figures.
+#[derive(Default)]
 struct Pass {
     policy_loss: f64,
     value_loss: f64,
@@ -752,15 +744,8 @@ enum Half {
     Critic,
 }
 
-/// What a half reports: its losses and diagnostics (actor: policy loss, entropy, approximate
-/// KL, clip fraction; critic: value loss), its pre-clip gradient norm and its time by phase.
-struct HalfPass {
-    losses: Vec<f64>,
-    grad_norm: f64,
-    timing: UpdateTiming,
-}
-
 impl Half {
+    /// The half's figures (the other half's fields left at zero) and its time by phase.
     fn step(
         self,
         c: &MappoConfig,
@@ -769,14 +754,15 @@ impl Half {
         vars: &[Var],
         mb: &Minibatch,
         iteration: u64,
-    ) -> Result<HalfPass, UpdateError> {
+    ) -> Result<(Pass, UpdateTiming), UpdateError> {
         let mut timing = UpdateTiming::default();
+        let mut pass = Pass::default();
         let started = Instant::now();
         let (eps, active, n) = (c.clip as f64, &mb.active, mb.active_count as f64);
         let masked_mean =
             |x: &Tensor| -> candle_core::Result<Tensor> { (x * active)?.sum_all()? / n };
         let scalar = |t: &Tensor| t.to_scalar::<f32>().map(|x| x as f64);
-        let (loss, losses) = match self {
+        let loss = match self {
             Half::Actor => {
                 let (logits, _) = net.actor_sequence(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
                 let log_probs = log_softmax(&logits)?;
@@ -801,8 +787,11 @@ impl Half {
                 let approx_kl = scalar(&masked_mean(&((&ratio - 1.0)? - &log_ratio)?)?)?;
                 let outside = ((&ratio - 1.0)?.abs()?.gt(eps)?.to_dtype(DType::F32))?;
                 let clip_fraction = scalar(&masked_mean(&outside)?)?;
-                let loss = (&policy_loss - (&entropy_mean * c.entropy_coef as f64)?)?;
-                (loss, vec![pl, ent, approx_kl, clip_fraction])
+                pass.policy_loss = pl;
+                pass.entropy = ent;
+                pass.approx_kl = approx_kl;
+                pass.clip_fraction = clip_fraction;
+                (&policy_loss - (&entropy_mean * c.entropy_coef as f64)?)?
             }
             Half::Critic => {
                 let (values, _) =
@@ -818,7 +807,8 @@ impl Half {
                 if !vl.is_finite() {
                     return Err(not_finite(iteration, "value loss", &vl.to_string()));
                 }
-                ((&value_loss * c.value_loss_coef as f64)?, vec![vl])
+                pass.value_loss = vl;
+                (&value_loss * c.value_loss_coef as f64)?
             }
         };
         timing.forward_s += started.elapsed().as_secs_f64();
@@ -827,20 +817,22 @@ impl Half {
         timing.backward_s += started.elapsed().as_secs_f64();
         let started = Instant::now();
         let grad_norm = gradient_norm(&grads, vars)?;
+        let tensor = match self {
+            Half::Actor => {
+                pass.grad_norm_actor = grad_norm;
+                "actor gradient"
+            }
+            Half::Critic => {
+                pass.grad_norm_critic = grad_norm;
+                "critic gradient"
+            }
+        };
         if !grad_norm.is_finite() {
-            let tensor = match self {
-                Half::Actor => "actor gradient",
-                Half::Critic => "critic gradient",
-            };
             return Err(not_finite(iteration, tensor, &format!("norm {grad_norm}")));
         }
         adam.step(&grads, clip_factor(grad_norm, c.max_grad_norm))?;
         timing.optimizer_s += started.elapsed().as_secs_f64();
-        Ok(HalfPass {
-            losses,
-            grad_norm,
-            timing,
-        })
+        Ok((pass, timing))
     }
 }
 

@@ -41,7 +41,7 @@ pub struct RolloutConfig {
 impl Default for RolloutConfig {
     fn default() -> Self {
         RolloutConfig {
-            actors: default_actors(),
+            actors: cores(),
             envs_per_actor: 16,
             chunk_steps: 100,
             chunks_per_actor: 1,
@@ -51,8 +51,9 @@ impl Default for RolloutConfig {
     }
 }
 
-/// One actor per core the machine offers.
-pub fn default_actors() -> usize {
+/// The cores the machine offers: the default number of actors (one per core) and the bound on
+/// the learner's default threads.
+pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 

@@ -31,7 +31,7 @@ use crate::cli::{ActorLaunch, TrainArgs};
 use crate::curriculum::{Curriculum, CurriculumPlan, MAX_LEVEL};
 use crate::mappo::{Mappo, MappoConfig};
 use crate::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
-use crate::run_config::{RolloutConfig, RolloutMode, RunConfig, TrainFile, default_actors};
+use crate::run_config::{RolloutConfig, RolloutMode, RunConfig, TrainFile, cores};
 use crate::simulate::load_config;
 use crate::transport::{ActorCommand, Transport, TransportSettings};
 
@@ -74,7 +74,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         }
     };
     set_network_threads(args.threads.unwrap_or(match config.rollout.mode {
-        RolloutMode::Sync => default_actors().min(2),
+        RolloutMode::Sync => cores().min(2),
         RolloutMode::Async => 1,
     }));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
@@ -379,7 +379,7 @@ impl Trainer {
                     chunks_rejected: self.chunks_rejected_before + stats.rejected,
                     collect_s,
                     update_s,
-                    learner_samples_per_s: (update.samples * update.passes) as f64
+                    learner_samples_per_s: (update.samples * self.mappo.config.epochs) as f64
                         / update.timing.passes_s,
                     timing: update.timing,
                 };
