@@ -351,6 +351,13 @@ impl RecurrentNet {
         steps: usize,
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let batch = h0.dim(0)?;
+        if x.dim(0)? != steps * batch {
+            candle_core::bail!(
+                "a sequence of {steps} steps of {batch} sequences needs {} rows, got {}",
+                steps * batch,
+                x.dim(0)?
+            );
+        }
         let mut y = self
             .input_norm
             .forward(&x.broadcast_mul(&self.input_scale)?)?;
@@ -363,13 +370,6 @@ impl RecurrentNet {
                 &norm.bias,
                 LAYER_NORM_EPS,
             )?;
-        }
-        if x.dim(0)? != steps * batch {
-            candle_core::bail!(
-                "a sequence of {steps} steps of {batch} sequences needs {} rows, got {}",
-                steps * batch,
-                x.dim(0)?
-            );
         }
         let states = self.gru.sequence(&y, h0, masks)?;
         let out = self.head.forward(&self.gru_norm.forward(&states)?)?;
