@@ -248,7 +248,9 @@ impl CustomOp3 for Backward<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::op_checks::{assert_close, assert_finite_differences, assert_same_gradients};
+    use crate::op_checks::{
+        Gaussian, assert_close, assert_finite_differences, assert_same_gradients,
+    };
     use candle_core::{DType, Device, Var};
 
     struct Case {
@@ -260,19 +262,16 @@ mod tests {
         loss_weights: Tensor,
     }
 
-    fn case(rows: usize, inputs: usize, outputs: usize) -> Case {
-        let dev = &Device::Cpu;
-        let var = |shape: &[usize], mean: f32, std: f32| {
-            Var::from_tensor(&Tensor::randn(mean, std, shape, dev).unwrap()).unwrap()
-        };
+    fn case(rows: usize, inputs: usize, outputs: usize, seed: u64) -> Case {
+        let mut g = Gaussian::new(seed);
         Case {
-            x: var(&[rows, inputs], 0.0, 1.0),
-            weight: var(&[outputs, inputs], 0.0, 0.8),
+            x: g.var(&[rows, inputs], 0.0, 1.0),
+            weight: g.var(&[outputs, inputs], 0.0, 0.8),
             // Biases around zero, so ReLU cuts a good share of the units.
-            bias: var(&[outputs], 0.0, 0.5),
-            gain: var(&[outputs], 1.0, 0.3),
-            shift: var(&[outputs], 0.0, 0.3),
-            loss_weights: Tensor::randn(0f32, 1.0, (rows, outputs), dev).unwrap(),
+            bias: g.var(&[outputs], 0.0, 0.5),
+            gain: g.var(&[outputs], 1.0, 0.3),
+            shift: g.var(&[outputs], 0.0, 0.3),
+            loss_weights: g.tensor(&[rows, outputs], 0.0, 1.0),
         }
     }
 
@@ -319,8 +318,8 @@ mod tests {
     #[test]
     fn matches_the_composed_layer_forward_and_every_gradient() {
         // One row, odd widths, and more rows than a gradient block.
-        for (rows, inputs, outputs) in [(1, 3, 5), (7, 18, 9), (150, 13, 64)] {
-            let c = case(rows, inputs, outputs);
+        for (rows, inputs, outputs, seed) in [(1, 3, 5, 1), (7, 18, 9, 2), (150, 13, 64, 3)] {
+            let c = case(rows, inputs, outputs, seed);
             let (fused, reference) = (c.fused(), c.composed());
             let shape = format!("{rows} × {inputs} → {outputs}");
             assert_close(&fused, &reference, 1e-4, &format!("y ({shape})"));
@@ -336,13 +335,13 @@ mod tests {
 
     #[test]
     fn gradients_match_finite_differences() {
-        let c = case(6, 5, 7);
+        let c = case(6, 5, 7, 4);
         assert_finite_differences(|| c.loss(&c.fused()), &c.vars(), 6, 3e-2);
     }
 
     #[test]
     fn mismatched_parameters_are_named_errors() {
-        let c = case(4, 3, 5);
+        let c = case(4, 3, 5, 5);
         let dev = &Device::Cpu;
         let zeros = |shape: &[usize]| Tensor::zeros(shape, DType::F32, dev).unwrap();
         let e = dense_relu_norm(&c.x, &zeros(&[5, 4]), &c.bias, &c.gain, &c.shift, 1e-5)

@@ -496,7 +496,9 @@ impl CustomOp3 for Backward<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::op_checks::{assert_close, assert_finite_differences, assert_same_gradients};
+    use crate::op_checks::{
+        Gaussian, assert_close, assert_finite_differences, assert_same_gradients,
+    };
     use candle_core::{D, DType, Device, Var};
     use rand::{RngExt, SeedableRng};
     use rand_pcg::Pcg64Mcg;
@@ -556,22 +558,14 @@ mod tests {
     /// Random inputs, with episode starts (mask 0) scattered inside the chunk.
     fn case(steps: usize, batch: usize, hidden: usize, inputs: usize, seed: u64) -> Case {
         let dev = &Device::Cpu;
-        let mut rng = Pcg64Mcg::seed_from_u64(seed);
-        let mut normal = |shape: &[usize], scale: f32| {
-            let n = shape.iter().product();
-            let v: Vec<f32> = (0..n)
-                .map(|_| scale * rng.sample::<f32, _>(rand_distr::StandardNormal))
-                .collect();
-            Tensor::from_vec(v, shape, dev).unwrap()
-        };
-        let var = |t: Tensor| Var::from_tensor(&t).unwrap();
-        let x = var(normal(&[steps * batch, inputs], 1.0));
-        let input_weight = var(normal(&[3 * hidden, inputs], 0.7));
-        let input_bias = var(normal(&[3 * hidden], 0.3));
-        let h0 = var(normal(&[batch, hidden], 0.5));
-        let weight = var(normal(&[3 * hidden, hidden], 0.6));
-        let bias = var(normal(&[3 * hidden], 0.3));
-        let loss_weights = normal(&[steps * batch, hidden], 1.0);
+        let mut g = Gaussian::new(seed);
+        let x = g.var(&[steps * batch, inputs], 0.0, 1.0);
+        let input_weight = g.var(&[3 * hidden, inputs], 0.0, 0.7);
+        let input_bias = g.var(&[3 * hidden], 0.0, 0.3);
+        let h0 = g.var(&[batch, hidden], 0.0, 0.5);
+        let weight = g.var(&[3 * hidden, hidden], 0.0, 0.6);
+        let bias = g.var(&[3 * hidden], 0.0, 0.3);
+        let loss_weights = g.tensor(&[steps * batch, hidden], 0.0, 1.0);
         let mut rng = Pcg64Mcg::seed_from_u64(seed + 1);
         let masks: Vec<f32> = (0..steps * batch)
             .map(|_| if rng.random_bool(0.3) { 0.0 } else { 1.0 })

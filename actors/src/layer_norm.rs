@@ -249,18 +249,16 @@ impl CustomOp3 for Backward {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::op_checks::{assert_close, assert_same_gradients};
-    use candle_core::{DType, Device, Var};
+    use crate::op_checks::{Gaussian, assert_close, assert_same_gradients};
+    use candle_core::{DType, Device};
 
     #[test]
     fn matches_the_composed_layer_norm_forward_and_backward() {
-        let dev = &Device::Cpu;
-        let x =
-            Var::from_tensor(&(Tensor::randn(0f32, 3.0, (150, 19), dev).unwrap() + 2.0).unwrap())
-                .unwrap();
-        let g = Var::from_tensor(&Tensor::randn(1f32, 0.5, 19, dev).unwrap()).unwrap();
-        let b = Var::from_tensor(&Tensor::randn(0f32, 0.5, 19, dev).unwrap()).unwrap();
-        let weights = Tensor::randn(0f32, 1.0, (150, 19), dev).unwrap();
+        let mut gaussian = Gaussian::new(1);
+        let x = gaussian.var(&[150, 19], 2.0, 3.0);
+        let g = gaussian.var(&[19], 1.0, 0.5);
+        let b = gaussian.var(&[19], 0.0, 0.5);
+        let weights = gaussian.tensor(&[150, 19], 0.0, 1.0);
         let fused = layer_norm(x.as_tensor(), g.as_tensor(), b.as_tensor(), 1e-5).unwrap();
         let reference =
             candle_nn::ops::layer_norm_slow(x.as_tensor(), g.as_tensor(), b.as_tensor(), 1e-5)

@@ -2,7 +2,30 @@
 //! gradient against the same computation composed of candle's ops, and gradients against
 //! central finite differences.
 
-use candle_core::{Tensor, Var};
+use candle_core::{Device, Tensor, Var};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+/// Seeded Gaussian tensors for the test cases, so every run checks the same inputs.
+pub struct Gaussian(Pcg64Mcg);
+
+impl Gaussian {
+    pub fn new(seed: u64) -> Self {
+        Gaussian(Pcg64Mcg::seed_from_u64(seed))
+    }
+
+    pub fn tensor(&mut self, shape: &[usize], mean: f32, std: f32) -> Tensor {
+        let n = shape.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|_| mean + std * self.0.sample::<f32, _>(rand_distr::StandardNormal))
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    pub fn var(&mut self, shape: &[usize], mean: f32, std: f32) -> Var {
+        Var::from_tensor(&self.tensor(shape, mean, std)).unwrap()
+    }
+}
 
 pub fn values(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1().unwrap()
