@@ -195,6 +195,37 @@ pub struct ScenarioConfig {
     pub arrival_radius: f32,
     /// Curriculum level 0–4 used when the world is built. (default: 0, paper §III-C.)
     pub level: usize,
+    /// What the agents are asked to do. (default: `formation`, the paper's method.)
+    pub task: Task,
+    /// Speed of the virtual leader in the `leader_follower` task, m/s. (default: 0.9, our
+    /// choice: 90 % of the MPE v_max, so followers that lag can catch up and the team still
+    /// arrives within an episode.)
+    pub leader_speed: f32,
+}
+
+/// The task the rewards and observations describe.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Task {
+    /// The paper's: hold the formation relative to each other, reach the destination, avoid
+    /// obstacles (eq. 3–5), from relative observations of the team.
+    Formation,
+    /// The paper's RL leader-follower baseline (§IV-C.2, after Qiu et al. 2021): a virtual
+    /// leader moves from the team's spawn centroid straight to the destination at
+    /// `leader_speed`; each agent tracks its own point of the ideal formation fitted onto the
+    /// spawn positions and carried along by the leader, and observes only that point, the
+    /// leader and its lidar ([`crate::world`] says how).
+    LeaderFollower,
+}
+
+impl Task {
+    /// The name `scenario.task` gives it in TOML.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Formation => "formation",
+            Task::LeaderFollower => "leader_follower",
+        }
+    }
 }
 
 /// The obstacle curriculum (paper §III-C, §IV-C.4).
@@ -340,6 +371,8 @@ impl Default for ScenarioConfig {
             episode_length: 500,
             arrival_radius: 1.0,
             level: 0,
+            task: Task::Formation,
+            leader_speed: 0.9,
         }
     }
 }
@@ -547,6 +580,7 @@ impl SimConfig {
             "must be at least 1",
         )?;
         non_negative("scenario.arrival_radius", s.arrival_radius)?;
+        positive("scenario.leader_speed", s.leader_speed)?;
         // The spawn square must fit the team with its gaps, or rejection sampling never ends.
         let body_diag = v.body[0].hypot(v.body[1]);
         let cell = body_diag + s.spawn_gap;

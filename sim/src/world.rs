@@ -10,6 +10,16 @@
 //! Rewards (eq. 3): r_i = r_form + α·r_navi,i + β·r_avoid,i with r_form = −E(p, q)/G(q) shared by
 //! the team (eq. 4), r_navi,i = D_i^{t−1} − D_i^t (eq. 5's navigation term, per agent) and
 //! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles.
+//!
+//! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
+//! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
+//! translation and assignment) and a virtual leader starts at their centroid, moving straight to
+//! the destination at `scenario.leader_speed` and stopping there. Agent i's target is its fitted
+//! slot carried along by the leader. It observes, in its own frame, the leader in neighbour slot 0
+//! (the other neighbour slots stay empty), its target in the destination block, and its lidar;
+//! it learns from r_i = −‖c_i − target_i‖²/G(q) + α·(d_i^{t−1} − d_i^t) + β·r_avoid,i, with d_i
+//! the distance to its target. E/G and the destination progress r_navi are still what the
+//! statistics report, so both tasks are measured alike.
 
 use parry2d::math::{Pose, Vector};
 use parry2d::shape::{Ball, Cuboid, Shape};
@@ -19,7 +29,7 @@ use rand_pcg::Pcg64Mcg;
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use crate::config::{CollisionResponse, SimConfig};
+use crate::config::{CollisionResponse, SimConfig, Task};
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
@@ -121,10 +131,14 @@ impl WorldParams {
         let c = &self.config;
         let team = self
             .ideal(c.agents)
-            .map_or(c.formation.side as f64, |q| q.scale().sqrt());
+            .map_or(c.formation.side as f64, |q| q.scale().sqrt()) as f32;
         FeatureLengths {
-            neighbour: team as f32,
-            destination: c.scenario.destination_distance[1],
+            neighbour: team,
+            // A follower's "destination" is its target, within a formation's size.
+            destination: match c.scenario.task {
+                Task::Formation => c.scenario.destination_distance[1],
+                Task::LeaderFollower => team,
+            },
             lidar: c.lidar.range,
         }
     }
@@ -139,7 +153,8 @@ pub struct RewardParts {
     pub navi: f32,
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
-    /// r_form + α r_navi + β r_avoid.
+    /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task, the
+    /// tracking reward in the leader-follower task (module docs).
     pub total: f32,
 }
 
@@ -180,6 +195,42 @@ pub struct World {
     ideal_changed: bool,
     positions_scratch: Vec<[f64; 2]>,
     episode: EpisodeAccumulator,
+    /// The leader-follower task's state, `None` in the formation task.
+    leader: Option<VirtualLeader>,
+}
+
+/// The virtual leader of the leader-follower task and the slots it carries.
+#[derive(Debug, Clone, Default)]
+struct VirtualLeader {
+    start: [f32; 2],
+    /// Unit vector from `start` toward the destination.
+    direction: [f32; 2],
+    /// Distance from `start` to the destination, where the leader stops.
+    travel: f32,
+    /// Each agent's fitted slot at the episode start.
+    slots: Vec<[f32; 2]>,
+    /// Each agent's distance to its target after the last step.
+    distance_to_target: Vec<f32>,
+}
+
+impl VirtualLeader {
+    /// The leader's position after `t` decision steps of `dt`.
+    fn at(&self, t: u32, dt: f32, speed: f32) -> [f32; 2] {
+        let s = (t as f32 * dt * speed).min(self.travel);
+        [
+            self.start[0] + s * self.direction[0],
+            self.start[1] + s * self.direction[1],
+        ]
+    }
+
+    /// Agent i's target when the leader is at `leader`.
+    fn target(&self, i: usize, leader: [f32; 2]) -> [f32; 2] {
+        let q = self.slots[i];
+        [
+            q[0] + leader[0] - self.start[0],
+            q[1] + leader[1] - self.start[1],
+        ]
+    }
 }
 
 impl World {
@@ -211,6 +262,8 @@ impl World {
             ideal_changed: false,
             positions_scratch: Vec::with_capacity(n),
             episode: EpisodeAccumulator::default(),
+            leader: (params.config.scenario.task == Task::LeaderFollower)
+                .then(VirtualLeader::default),
             params,
         };
         world.reset(seed);
@@ -343,7 +396,58 @@ impl World {
             self.distance_to_destination[i] = self.distance_to(i, self.destination);
         }
         self.update_formation_error();
+        self.place_leader();
         self.episode.begin(self.seed, self.level);
+    }
+
+    /// The leader-follower task: fits the ideal formation onto the spawn positions and puts the
+    /// leader at their centroid, heading for the destination.
+    fn place_leader(&mut self) {
+        let Some(mut leader) = self.leader.take() else {
+            return;
+        };
+        let p = Arc::clone(&self.params);
+        let positions = self.active_positions();
+        let ideal = p
+            .ideal(positions.len())
+            .expect("a validated team has ≥ 2 agents");
+        let fit = ideal.fit(&positions, p.error_options);
+        leader.slots = fit
+            .slots
+            .iter()
+            .map(|s| [s[0] as f32, s[1] as f32])
+            .collect();
+        let c = crate::formation::centroid(&positions);
+        leader.start = [c[0] as f32, c[1] as f32];
+        let (dx, dy) = (
+            self.destination[0] - leader.start[0],
+            self.destination[1] - leader.start[1],
+        );
+        leader.travel = length(dx, dy);
+        leader.direction = if leader.travel > 0.0 {
+            [dx / leader.travel, dy / leader.travel]
+        } else {
+            [1.0, 0.0]
+        };
+        leader.distance_to_target = (0..self.vehicles.len())
+            .map(|i| self.distance_to(i, leader.slots[i]))
+            .collect();
+        self.leader = Some(leader);
+    }
+
+    /// The virtual leader's position now, in the leader-follower task.
+    pub fn leader(&self) -> Option<[f32; 2]> {
+        let s = &self.params.config.scenario;
+        let dt = self.params.kinematics.dt;
+        self.leader
+            .as_ref()
+            .map(|l| l.at(self.t, dt, s.leader_speed))
+    }
+
+    /// Agent i's target now, in the leader-follower task.
+    pub fn follow_target(&self, i: usize) -> Option<[f32; 2]> {
+        let leader = self.leader()?;
+        self.leader.as_ref().map(|l| l.target(i, leader))
     }
 
     /// The axis-aligned region obstacles are drawn from: [x_min, y_min, x_max, y_max].
@@ -400,6 +504,11 @@ impl World {
         self.update_formation_error();
         let r_form = -(self.formation_error / self.formation_scale) as f32;
         let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
+        let leader_next = self
+            .leader
+            .as_ref()
+            .map(|l| l.at(self.t + 1, cfg.vehicle.dt, cfg.scenario.leader_speed));
+        let team_scale = p.ideal(n).map_or(1.0, |q| q.scale() as f32);
         for i in 0..n {
             if !self.active[i] {
                 self.rewards[i] = RewardParts::default();
@@ -409,11 +518,22 @@ impl World {
             let navi = self.distance_to_destination[i] - d;
             self.distance_to_destination[i] = d;
             let avoid = -(self.collisions[i] as f32);
+            let total = match (self.leader.as_mut(), leader_next) {
+                (Some(leader), Some(at)) => {
+                    let target = leader.target(i, at);
+                    let c = self.centres[i];
+                    let d_target = length(target[0] - c[0], target[1] - c[1]);
+                    let follow = leader.distance_to_target[i] - d_target;
+                    leader.distance_to_target[i] = d_target;
+                    -d_target * d_target / team_scale + alpha * follow + beta * avoid
+                }
+                _ => r_form + alpha * navi + beta * avoid,
+            };
             self.rewards[i] = RewardParts {
                 form: r_form,
                 navi,
                 avoid,
-                total: r_form + alpha * navi + beta * avoid,
+                total,
             };
         }
         self.t += 1;
@@ -594,24 +714,31 @@ impl World {
                 }
                 [range, c, s]
             };
-            for j in 0..slots {
-                if j == i {
-                    continue;
+            if let Some(leader) = &self.leader {
+                // Leader-follower: the leader in slot 0, the agent's target as its destination.
+                let at = leader.at(self.t, p.kinematics.dt, p.config.scenario.leader_speed);
+                row.fill(0.0);
+                let [range, c, s] = relative(at, &mut self.rng);
+                row[layout.neighbour(0)].copy_from_slice(&[range, c, s, 1.0]);
+                let target = relative(leader.target(i, at), &mut self.rng);
+                row[layout.destination()].copy_from_slice(&target);
+            } else {
+                for j in (0..slots).filter(|&j| j != i) {
+                    let block = &mut row[layout.neighbour(ObsLayout::slot_of(i, j))];
+                    let heard = j < n
+                        && self.active[j]
+                        && !(sensing.link_dropout > 0.0
+                            && self.rng.random::<f32>() < sensing.link_dropout);
+                    if heard {
+                        let [range, c, s] = relative(self.centres[j], &mut self.rng);
+                        block.copy_from_slice(&[range, c, s, 1.0]);
+                    } else {
+                        block.fill(0.0);
+                    }
                 }
-                let block = &mut row[layout.neighbour(ObsLayout::slot_of(i, j))];
-                let heard = j < n
-                    && self.active[j]
-                    && !(sensing.link_dropout > 0.0
-                        && self.rng.random::<f32>() < sensing.link_dropout);
-                if heard {
-                    let [range, c, s] = relative(self.centres[j], &mut self.rng);
-                    block.copy_from_slice(&[range, c, s, 1.0]);
-                } else {
-                    block.fill(0.0);
-                }
+                let dest = relative(self.destination, &mut self.rng);
+                row[layout.destination()].copy_from_slice(&dest);
             }
-            let dest = relative(self.destination, &mut self.rng);
-            row[layout.destination()].copy_from_slice(&dest);
 
             let nearest = self.scan_nearest(i);
             self.lidar_nearest[i] = nearest;

@@ -623,3 +623,91 @@ mod config_errors {
         assert!(seen >= 3, "configs/ holds the presets");
     }
 }
+
+/// The leader-follower task against a hand computation: a perfect square at rest, whose fitted
+/// slots are the agents themselves, and a leader that leaves the centroid along +x.
+#[test]
+fn a_follower_tracks_its_fitted_slot_carried_by_the_leader() {
+    let mut config = SimConfig::default();
+    config.scenario.task = sim::config::Task::LeaderFollower;
+    config.scenario.episode_length = 10_000;
+    let (alpha, speed, dt) = (
+        config.reward.alpha,
+        config.scenario.leader_speed,
+        config.vehicle.dt,
+    );
+    let p = params(config);
+    let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
+    let v = |x, y, theta| VehicleState {
+        x,
+        y,
+        theta,
+        v: 0.0,
+        steer: 0.0,
+    };
+    let square = [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]];
+    let headings = [0.0, PI / 2.0, PI, -PI / 2.0];
+    let vehicles: Vec<_> = square
+        .iter()
+        .zip(headings)
+        .map(|(c, h)| v(c[0], c[1], h))
+        .collect();
+    world.place(&vehicles, &[], [12.0, 2.0]).unwrap();
+    assert_eq!(world.leader(), Some([2.0, 2.0]), "the spawn centroid");
+    for (i, c) in square.iter().enumerate() {
+        let t = world.follow_target(i).unwrap();
+        assert!(
+            (t[0] - c[0]).abs() < 1e-5 && (t[1] - c[1]).abs() < 1e-5,
+            "slot {i}: {t:?}"
+        );
+    }
+
+    // Everyone stands still; the leader moves s = speed·dt along +x and so do the targets.
+    world.step(&[0; 4], 0).unwrap();
+    let s = speed * dt;
+    let scale = p.ideal(4).unwrap().scale() as f32;
+    let b = observe(&mut world);
+    let layout = p.layout;
+    for (i, c) in square.iter().enumerate() {
+        let r = world.reward(i);
+        let expected = -s * s / scale + alpha * (0.0 - s);
+        assert!(
+            (r.total - expected).abs() < 1e-5,
+            "agent {i}: {} vs {expected}",
+            r.total
+        );
+        assert!(
+            r.form.abs() < 1e-6,
+            "E/G of the perfect square is still reported"
+        );
+        let row = &b.obs[i * layout.width()..(i + 1) * layout.width()];
+        // The target, s ahead along +x, in the agent's own frame.
+        let (sin_h, cos_h) = headings[i].sin_cos();
+        let target = &row[layout.destination()];
+        assert!((target[0] - s).abs() < 1e-5, "agent {i}: {target:?}");
+        assert!((target[1] - cos_h).abs() < 1e-4 && (target[2] + sin_h).abs() < 1e-4);
+        // The leader in slot 0, the other slots empty.
+        let leader = [2.0 + s, 2.0];
+        let (dx, dy) = (leader[0] - c[0], leader[1] - c[1]);
+        let d = dx.hypot(dy);
+        let n0 = &row[layout.neighbour(0)];
+        assert!(
+            (n0[0] - d).abs() < 1e-5 && n0[3] == 1.0,
+            "agent {i}: {n0:?}"
+        );
+        assert!((n0[1] - (dx * cos_h + dy * sin_h) / d).abs() < 1e-5);
+        for k in 1..3 {
+            assert_eq!(&row[layout.neighbour(k)], &[0.0; 4], "agent {i}, slot {k}");
+        }
+    }
+
+    // The leader stops at the destination.
+    for _ in 0..200 {
+        world.step(&[0; 4], 0).unwrap();
+    }
+    let l = world.leader().unwrap();
+    assert!(
+        (l[0] - 12.0).abs() < 1e-4 && (l[1] - 2.0).abs() < 1e-4,
+        "{l:?}"
+    );
+}
