@@ -1,9 +1,10 @@
 //! Everything that decides an action from what a vehicle sees: the policy network (the one
 //! definition the learner trains), the actor process that runs it over a `VecEnv` and streams
-//! rollout chunks through shared memory, and the random controller. The classic baselines join
-//! them behind the same contract (`sim::Controller`).
+//! rollout chunks through shared memory, the classic baselines (MPC, fuzzy control) and the
+//! random controller, all behind one contract (`sim::Controller`).
 
 pub mod actor;
+pub mod baselines;
 mod cpu_storage;
 mod dense;
 mod error;
@@ -13,9 +14,11 @@ mod matrix;
 #[cfg(test)]
 mod op_checks;
 pub mod policy;
+mod policy_controller;
 mod random;
 pub mod rollout;
 mod vector_math;
 
 pub use error::{Error, Result};
+pub use policy_controller::PolicyController;
 pub use random::RandomController;

@@ -18,10 +18,11 @@ impl RandomController {
 }
 
 impl Controller for RandomController {
-    fn act(&mut self, world: &World, _obs: &[f32], actions: &mut [u32]) {
+    fn act(&mut self, world: &World, _obs: &[f32], actions: &mut [u32]) -> sim::Result<()> {
         let n = world.params().actions.len() as u32;
         for a in actions {
             *a = self.rng.random_range(0..n);
         }
+        Ok(())
     }
 }

@@ -12,9 +12,14 @@ use crate::world::{StepOutcome, World};
 
 /// Something that chooses actions.
 pub trait Controller {
+    /// Forgets the last episode (a recurrent state, a quantizer's residue); called by
+    /// [`run_episode`] before the first action of each episode.
+    fn begin_episode(&mut self, _world: &World) {}
+
     /// Writes one action per agent (`actions.len() == world.agents()`) given the world and the
-    /// observations of its N_max slots (`obs`, rows of `ObsLayout::width()`).
-    fn act(&mut self, world: &World, obs: &[f32], actions: &mut [u32]);
+    /// observations of its N_max slots (`obs`, rows of `ObsLayout::width()`). An error names
+    /// the controller and what failed; the world has not moved.
+    fn act(&mut self, world: &World, obs: &[f32], actions: &mut [u32]) -> Result<()>;
 }
 
 /// Buffers for one world's observations.
@@ -49,10 +54,11 @@ pub fn run_episode(
 ) -> Result<EpisodeStats> {
     let mut buffers = ObservationBuffers::for_world(world);
     let mut actions = vec![0u32; world.agents()];
+    controller.begin_episode(world);
     buffers.observe(world);
     after_step(world)?;
     loop {
-        controller.act(world, &buffers.obs, &mut actions);
+        controller.act(world, &buffers.obs, &mut actions)?;
         let outcome = world.step(&actions, 0)?;
         buffers.observe(world);
         after_step(world)?;

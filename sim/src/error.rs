@@ -44,6 +44,10 @@ pub enum Error {
         source: std::io::Error,
     },
 
+    /// A controller could not decide (a network that failed to run, a solver that failed).
+    #[error("controller `{controller}`: {message}")]
+    Controller { controller: String, message: String },
+
     /// Drawing a frame failed.
     #[error("rendering {path}: {message}")]
     Render { path: PathBuf, message: String },
