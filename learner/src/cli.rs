@@ -4,6 +4,7 @@ use clap::{Args, Parser, Subcommand};
 use std::ffi::OsString;
 use std::path::PathBuf;
 
+use crate::evaluate::ControllerSpec;
 use crate::{bench, evaluate, plot, simulate, train};
 
 pub use actor_args::{ActorArgs, ActorLaunch};
@@ -21,9 +22,9 @@ enum Command {
     /// Train a formation policy with MAPPO (defaults: 4 agents in a square, MPE kinematics,
     /// adaptive curriculum from level 0).
     Train(TrainArgs),
-    /// Run seeded episodes with a trained policy and print their metrics.
+    /// Run seeded episodes under a trained policy or a baseline and print their metrics.
     Eval(EvalArgs),
-    /// Write a GIF of one episode driven by a trained policy.
+    /// Write a GIF of one episode driven by a trained policy or a baseline.
     Render(RenderArgs),
     /// Draw a run's training curves as PNG files.
     Plot(PlotArgs),
@@ -49,7 +50,7 @@ pub struct SimArgs {
     /// Curriculum level 0–4 (overrides the configuration's `scenario.level`).
     #[arg(long)]
     pub level: Option<usize>,
-    /// Who decides the actions.
+    /// Who decides the actions: `random`, `mpc` or `fuzzy`.
     #[arg(long, default_value = "random")]
     pub controller: String,
     /// Number of episodes.
@@ -136,12 +137,20 @@ fn parse_steps(text: &str) -> Result<u64, String> {
 /// Options of `relform eval`.
 #[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
-    /// A run directory or a checkpoint file (e.g. models/mpe-4-square.safetensors).
-    #[arg(long, default_value = DEFAULT_MODEL)]
+    /// The formation policy to evaluate when no `--controller` is given: a run directory or a
+    /// checkpoint file (e.g. models/mpe-4-square.safetensors).
+    #[arg(long, default_value = DEFAULT_MODEL, conflicts_with = "controller")]
     pub checkpoint: PathBuf,
-    /// Scenario to evaluate in (default: the checkpoint's own).
+    /// Who drives, once per controller to compare, all on the same episodes:
+    /// `policy:RUN_DIR`, `mpc`, `fuzzy` or `leader-follower:RUN_DIR`.
+    #[arg(long)]
+    pub controller: Vec<ControllerSpec>,
+    /// Scenario to evaluate in (default: the first checkpoint's, else the built-in one).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Number of agents (default: the scenario's).
+    #[arg(long)]
+    pub agents: Option<usize>,
     /// Curriculum level (default: the scenario's).
     #[arg(long)]
     pub level: Option<usize>,
@@ -153,17 +162,24 @@ pub struct EvalArgs {
     /// Take the most probable action instead of sampling from the policy (seeded).
     #[arg(long)]
     pub greedy: bool,
-    /// One JSON object instead of a table.
+    /// One JSON object per controller instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// A PNG of mean E/G and navigation reward against the step, every controller on it.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
 }
 
 /// Options of `relform render`.
 #[derive(Args, Debug, Clone)]
 pub struct RenderArgs {
-    /// A run directory or a checkpoint file.
-    #[arg(long, default_value = DEFAULT_MODEL)]
+    /// The formation policy to drive when no `--controller` is given: a run directory or a
+    /// checkpoint file.
+    #[arg(long, default_value = DEFAULT_MODEL, conflicts_with = "controller")]
     pub checkpoint: PathBuf,
+    /// Who drives: `policy:RUN_DIR`, `mpc`, `fuzzy` or `leader-follower:RUN_DIR`.
+    #[arg(long)]
+    pub controller: Option<ControllerSpec>,
     #[arg(long)]
     pub config: Option<PathBuf>,
     #[arg(long)]

@@ -1,115 +1,273 @@
-//! `relform eval` and `relform render`: a trained policy (a run's checkpoint or a shipped model)
-//! driving seeded episodes, in-process.
+//! `relform eval` and `relform render`: seeded episodes under any controller — a trained policy
+//! (a run's checkpoint or a shipped model), the MPC or fuzzy baseline, or an RL leader-follower
+//! policy — through the one loop [`sim::run_episode`].
 //!
-//! The actor network alone decides, from each agent's relative observation (the critic is a
-//! training device). Actions are sampled from the policy, seeded, as in training; `--greedy`
-//! takes the most probable instead (the MAPPO reference's evaluation). Sampling is the default
-//! because a policy over a handful of discrete (speed, turn) actions steers finely by mixing
-//! them: run d of docs/RESULTS.md held E/G 0.24 sampled and 1.36 greedy over the same 40
-//! episodes, its greedy agents drifting apart on the one action each prefers.
+//! Every controller drives the same episodes: episode k of a run with seed S is
+//! `World::reset(S + k)`, the same spawn, destination and obstacles whatever the controller (the
+//! leader-follower task draws nothing more), and the same episode `relform sim --seed S` shows.
+//! The scenario is `--config`'s, else the first checkpoint's, else the defaults; `--agents` and
+//! `--level` override it. A checkpoint whose observation layout or team does not fit that
+//! scenario, or that was trained for the other task, is refused before any episode runs.
 //!
-//! Episode k of a run with seed S is `World::reset(S + k)`, the same episode `relform sim --seed
-//! S` shows under another controller.
+//! Per controller the report has E/G (over each whole episode, over its second half, after its
+//! last step), the formation convergence step (the first step after which E/G stays under
+//! [`CONVERGED`] to the episode's end; episodes that end above it have none), the
+//! collision-free and arrival rates, the arrival time and the navigation reward (mean progress
+//! toward the destination, m/s). `--plot` draws the mean E/G and navigation reward against the
+//! step for all controllers on one figure (the paper's Fig. 4); at each step the mean is over
+//! the episodes still running.
 
-use anyhow::Context;
-use candle_core::Tensor;
-use rand::SeedableRng;
-use rand_pcg::Pcg64Mcg;
+use anyhow::{Context, bail};
 use serde::Serialize;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
 use std::sync::Arc;
 
-use actors::policy::{ActorCritic, log_softmax, sample_actions, zero_state};
-use sim::controller::ObservationBuffers;
+use actors::PolicyController;
+use actors::baselines::{FuzzyController, MpcController};
+use sim::config::Task;
 use sim::render::{GifRecorder, save_frame};
-use sim::world::StepOutcome;
-use sim::{EpisodeStats, World, WorldParams};
+use sim::{Controller, EpisodeStats, SimConfig, World, WorldParams, run_episode};
 
 use crate::checkpoint::Checkpoint;
 use crate::cli::{EvalArgs, RenderArgs};
 use crate::simulate::{gif_timing, load_config};
 
-/// A policy stepping one world.
-pub struct PolicyDriver {
-    net: ActorCritic,
-    state: Tensor,
-    starts: bool,
-    /// `Some`: sample actions with this generator; `None`: take the most probable.
-    sampling: Option<Pcg64Mcg>,
+/// The E/G under which a formation counts as converged.
+pub const CONVERGED: f64 = 0.05;
+
+/// A controller named on the command line.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ControllerSpec {
+    /// `policy:RUN_DIR_OR_FILE`: a formation policy trained by `relform train`.
+    Policy(PathBuf),
+    /// `mpc`: the MPC baseline (global information).
+    Mpc,
+    /// `fuzzy`: the fuzzy-control baseline (global information).
+    Fuzzy,
+    /// `leader-follower:RUN_DIR_OR_FILE`: a policy trained on the leader-follower task.
+    LeaderFollower(PathBuf),
 }
 
-impl PolicyDriver {
-    pub fn new(net: ActorCritic, sample_seed: Option<u64>) -> anyhow::Result<Self> {
-        Ok(PolicyDriver {
-            state: zero_state(1, &net.device)?,
-            net,
-            starts: true,
-            sampling: sample_seed.map(Pcg64Mcg::seed_from_u64),
-        })
-    }
+const KNOWN: &str = "policy:RUN_DIR, mpc, fuzzy, leader-follower:RUN_DIR";
 
-    /// Runs one episode of `world` (reset by the caller), calling `after_step` after the first
-    /// observation and after every step.
-    pub fn episode(
-        &mut self,
-        world: &mut World,
-        mut after_step: impl FnMut(&World) -> anyhow::Result<()>,
-    ) -> anyhow::Result<EpisodeStats> {
-        let mut buffers = ObservationBuffers::for_world(world);
-        let slots = world.params().layout.slots();
-        let actions_n = self.net.shape.actions;
-        self.state = zero_state(slots, &self.net.device)?;
-        self.starts = true;
-        let mut actions = vec![0u32; slots];
-        let mut log_probs = vec![0f32; slots];
-        buffers.observe(world);
-        after_step(world)?;
-        loop {
-            let mask = self.net.masks(&vec![self.starts; slots])?;
-            let obs = self.net.batch(&buffers.obs, slots)?;
-            let (logits, h) = self.net.actor_sequence(&obs, &self.state, &mask, 1)?;
-            self.state = h.detach();
-            self.starts = false;
-            let lp = log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?;
-            match &mut self.sampling {
-                Some(rng) => sample_actions(&lp, actions_n, rng, &mut actions, &mut log_probs),
-                None => {
-                    for (row, a) in lp.chunks_exact(actions_n).zip(&mut actions) {
-                        *a = argmax(row) as u32;
-                    }
-                }
+impl FromStr for ControllerSpec {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        let checkpoint = |rest: &str| {
+            if rest.is_empty() {
+                Err(format!(
+                    "controller `{text}` needs a checkpoint after the colon"
+                ))
+            } else {
+                Ok(PathBuf::from(rest))
             }
-            let outcome = world.step(&actions[..world.agents()], 0)?;
-            buffers.observe(world);
-            after_step(world)?;
-            if outcome != StepOutcome::Running {
-                return Ok(world.episode_stats());
-            }
+        };
+        match text.split_once(':') {
+            Some(("policy", rest)) => checkpoint(rest).map(ControllerSpec::Policy),
+            Some(("leader-follower", rest)) => checkpoint(rest).map(ControllerSpec::LeaderFollower),
+            None if text == "mpc" => Ok(ControllerSpec::Mpc),
+            None if text == "fuzzy" => Ok(ControllerSpec::Fuzzy),
+            _ => Err(format!("unknown controller `{text}`: known are {KNOWN}")),
         }
     }
 }
 
-fn argmax(xs: &[f32]) -> usize {
-    xs.iter()
-        .enumerate()
-        .fold((0, f32::NEG_INFINITY), |best, (k, &x)| {
-            if x > best.1 { (k, x) } else { best }
-        })
-        .0
+impl fmt::Display for ControllerSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ControllerSpec::Policy(p) => write!(f, "policy:{}", p.display()),
+            ControllerSpec::Mpc => f.write_str("mpc"),
+            ControllerSpec::Fuzzy => f.write_str("fuzzy"),
+            ControllerSpec::LeaderFollower(p) => write!(f, "leader-follower:{}", p.display()),
+        }
+    }
 }
 
-/// What `relform eval --json` prints.
+impl ControllerSpec {
+    fn checkpoint(&self) -> Option<&Path> {
+        match self {
+            ControllerSpec::Policy(p) | ControllerSpec::LeaderFollower(p) => Some(p),
+            ControllerSpec::Mpc | ControllerSpec::Fuzzy => None,
+        }
+    }
+
+    /// The task the controller's world runs.
+    fn task(&self) -> Task {
+        match self {
+            ControllerSpec::LeaderFollower(_) => Task::LeaderFollower,
+            _ => Task::Formation,
+        }
+    }
+}
+
+/// A controller ready to run, with the world it runs in.
+pub struct Prepared {
+    pub name: String,
+    pub world: World,
+    pub controller: Box<dyn Controller>,
+}
+
+/// The scenario every controller of a run shares: `config`'s, else the first checkpoint's, else
+/// the defaults; then `agents` and `level`.
+fn shared_scenario(
+    specs: &[ControllerSpec],
+    config: Option<&Path>,
+    agents: Option<usize>,
+    level: Option<usize>,
+) -> anyhow::Result<SimConfig> {
+    let mut sim = match (config, specs.iter().find_map(ControllerSpec::checkpoint)) {
+        (Some(path), _) => load_config(Some(path), None)?,
+        (None, Some(checkpoint)) => {
+            let mut sim = Checkpoint::load(checkpoint)?.config.sim;
+            sim.scenario.task = Task::Formation;
+            sim
+        }
+        (None, None) => SimConfig::default(),
+    };
+    if let Some(n) = agents {
+        sim.agents = n;
+        if sim.max_agents.is_some_and(|slots| slots < n) {
+            sim.max_agents = Some(n);
+        }
+    }
+    if let Some(l) = level {
+        sim.scenario.level = l;
+    }
+    sim.validate()?;
+    Ok(sim)
+}
+
+/// Builds `spec`'s controller and world in `scenario`. A checkpoint must have been trained for
+/// the controller's task, on observations of the scenario's layout.
+pub fn prepare(
+    spec: &ControllerSpec,
+    scenario: &SimConfig,
+    seed: u64,
+    greedy: bool,
+) -> anyhow::Result<Prepared> {
+    let mut sim = scenario.clone();
+    sim.scenario.task = spec.task();
+    let controller: Box<dyn Controller> = match spec {
+        ControllerSpec::Mpc => Box::new(MpcController::default()),
+        ControllerSpec::Fuzzy => Box::new(FuzzyController::with_defaults(sim.vehicle.dt)),
+        ControllerSpec::Policy(path) | ControllerSpec::LeaderFollower(path) => {
+            let ckpt = Checkpoint::load(path)?;
+            let trained = &ckpt.config.sim;
+            if trained.scenario.task != spec.task() {
+                bail!(
+                    "controller `{spec}`: {} was trained with scenario.task = `{}`; this controller needs `{}`",
+                    ckpt.path.display(),
+                    trained.scenario.task.name(),
+                    spec.task().name()
+                );
+            }
+            sim.scenario.leader_speed = trained.scenario.leader_speed;
+            let fits = |c: &SimConfig| {
+                let layout = sim::ObsLayout::new(c.slots());
+                format!(
+                    "{} agents, {} observation slots of {} floats, {} actions",
+                    c.agents,
+                    c.slots(),
+                    layout.width(),
+                    c.vehicle.actions.len()
+                )
+            };
+            // The scenario's own network shape first, so a mismatch names the tensor too.
+            crate::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
+                .and_then(|fresh| ckpt.load_params(&fresh.params))
+                .and_then(|()| {
+                    if trained.agents != sim.agents {
+                        bail!("the checkpoint's team differs");
+                    }
+                    Ok(())
+                })
+                .with_context(|| {
+                    format!(
+                        "controller `{spec}`: the scenario ({}) does not fit {} (trained with {})",
+                        fits(&sim),
+                        ckpt.path.display(),
+                        fits(trained)
+                    )
+                })?;
+            let net = ckpt.network()?;
+            Box::new(PolicyController::new(net, (!greedy).then_some(seed))?)
+        }
+    };
+    let level = sim.scenario.level;
+    let world = World::new(Arc::new(WorldParams::new(sim)?), level, seed)?;
+    Ok(Prepared {
+        name: spec.to_string(),
+        world,
+        controller,
+    })
+}
+
+/// One episode's statistics and its E/G and navigation reward at every step (step 0 is the
+/// start).
+pub struct EpisodeRecord {
+    pub stats: EpisodeStats,
+    pub formation_error: Vec<f64>,
+    /// Mean r_navi over the active agents per second, m/s.
+    pub progress: Vec<f64>,
+}
+
+impl EpisodeRecord {
+    /// The first step after which E/G stays under [`CONVERGED`], if the episode ends so.
+    pub fn convergence_step(&self) -> Option<usize> {
+        let last_above = self.formation_error.iter().rposition(|&e| e >= CONVERGED);
+        match last_above {
+            None => Some(0),
+            Some(t) if t + 1 < self.formation_error.len() => Some(t + 1),
+            Some(_) => None,
+        }
+    }
+}
+
+/// Runs episode `seed` of `prepared`, recording it.
+pub fn record_episode(prepared: &mut Prepared, seed: u64) -> anyhow::Result<EpisodeRecord> {
+    let world = &mut prepared.world;
+    world.reset(seed);
+    let dt = world.params().kinematics.dt as f64;
+    let (mut formation_error, mut progress) = (Vec::new(), Vec::new());
+    let stats = run_episode(world, prepared.controller.as_mut(), |w| {
+        formation_error.push(w.normalized_formation_error());
+        let active: Vec<usize> = (0..w.agents()).filter(|&i| w.is_active(i)).collect();
+        let navi: f64 = active.iter().map(|&i| w.reward(i).navi as f64).sum();
+        progress.push(navi / active.len().max(1) as f64 / dt);
+        Ok(())
+    })?;
+    Ok(EpisodeRecord {
+        stats,
+        formation_error,
+        progress,
+    })
+}
+
+/// What `relform eval --json` prints, one object per controller.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalSummary {
-    pub checkpoint: String,
+    pub controller: String,
+    pub agents: usize,
     pub level: usize,
     pub seed: u64,
     pub episodes: usize,
     /// E/G averaged over the second half of each episode, then over episodes.
     pub mean_formation_error_normalized: f64,
+    /// E/G averaged over every step of each episode, then over episodes.
+    pub episode_formation_error_normalized: f64,
     /// E/G after each episode's last step, averaged.
     pub final_formation_error_normalized: f64,
+    /// The mean convergence step of the episodes that converged (module docs); `null` if none.
+    pub convergence_step_mean: Option<f64>,
+    /// The fraction of episodes that converged.
+    pub converged_rate: f64,
     pub collision_free_rate: f64,
     pub arrival_rate: f64,
+    /// The mean time to arrive of the episodes that arrived, s; `null` if none.
+    pub arrival_time_s_mean: Option<f64>,
     pub mean_progress_mps: f64,
     pub mean_return: f64,
     pub mean_collisions: f64,
@@ -117,18 +275,37 @@ pub struct EvalSummary {
 }
 
 impl EvalSummary {
-    fn of(checkpoint: String, level: usize, seed: u64, all: &[EpisodeStats]) -> Self {
+    fn of(controller: String, world: &World, seed: u64, all: &[EpisodeRecord]) -> Self {
         let n = all.len().max(1) as f64;
-        let mean = |f: &dyn Fn(&EpisodeStats) -> f64| all.iter().map(f).sum::<f64>() / n;
+        let mean =
+            |f: &dyn Fn(&EpisodeStats) -> f64| all.iter().map(|r| f(&r.stats)).sum::<f64>() / n;
+        let mean_of_some = |values: Vec<f64>| {
+            (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+        };
+        let converged: Vec<f64> = all
+            .iter()
+            .filter_map(|r| r.convergence_step().map(|t| t as f64))
+            .collect();
+        let dt = world.params().kinematics.dt as f64;
+        let arrivals: Vec<f64> = all
+            .iter()
+            .filter(|r| r.stats.arrived)
+            .map(|r| r.stats.length as f64 * dt)
+            .collect();
         EvalSummary {
-            checkpoint,
-            level,
+            controller,
+            agents: world.agents(),
+            level: world.level(),
             seed,
             episodes: all.len(),
             mean_formation_error_normalized: mean(&|s| s.second_half_formation_error_normalized),
+            episode_formation_error_normalized: mean(&|s| s.mean_formation_error_normalized),
             final_formation_error_normalized: mean(&|s| s.final_formation_error_normalized),
+            converged_rate: converged.len() as f64 / n,
+            convergence_step_mean: mean_of_some(converged),
             collision_free_rate: mean(&|s| (s.collisions == 0) as u8 as f64),
             arrival_rate: mean(&|s| s.arrived as u8 as f64),
+            arrival_time_s_mean: mean_of_some(arrivals),
             mean_progress_mps: mean(&|s| s.mean_progress_mps),
             mean_return: mean(&|s| s.return_total),
             mean_collisions: mean(&|s| s.collisions as f64),
@@ -137,70 +314,93 @@ impl EvalSummary {
     }
 }
 
-/// The checkpoint's network and the world it runs in: the checkpoint's scenario unless
-/// `--config` gives another, at `--level` if given. The network keeps what it was trained with
-/// (its input scales come from the training scenario); another scenario must give observations
-/// of the same shape.
-fn setup(
-    checkpoint: &std::path::Path,
-    config: Option<&std::path::Path>,
-    level: Option<usize>,
-) -> anyhow::Result<(Checkpoint, ActorCritic, sim::SimConfig)> {
-    let ckpt = Checkpoint::load(checkpoint)?;
-    let mut sim = match config {
-        Some(_) => load_config(config, None)?,
-        None => ckpt.config.sim.clone(),
-    };
-    if let Some(l) = level {
-        sim.scenario.level = l;
-        sim.validate()?;
+/// The controllers `--controller` names, or the policy of `--checkpoint`.
+fn specs(controllers: &[ControllerSpec], checkpoint: &Path) -> Vec<ControllerSpec> {
+    if controllers.is_empty() {
+        vec![ControllerSpec::Policy(checkpoint.to_path_buf())]
+    } else {
+        controllers.to_vec()
     }
-    // The scenario's own network shape first, so a mismatch names the tensor that differs.
-    crate::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
-        .and_then(|fresh| ckpt.load_params(&fresh.params))
-        .context("the scenario's observations do not fit the checkpoint's network")?;
-    let net = ckpt.network()?;
-    Ok((ckpt, net, sim))
 }
 
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let (ckpt, net, sim) = setup(&args.checkpoint, args.config.as_deref(), args.level)?;
-    let level = sim.scenario.level;
-    let mut world = World::new(Arc::new(WorldParams::new(sim)?), level, args.seed)?;
-    let mut driver = PolicyDriver::new(net, (!args.greedy).then_some(args.seed))?;
-    let mut all = Vec::with_capacity(args.episodes);
-    for k in 0..args.episodes as u64 {
-        world.reset(args.seed + k);
-        all.push(driver.episode(&mut world, |_| Ok(()))?);
+    let specs = specs(&args.controller, &args.checkpoint);
+    let scenario = shared_scenario(&specs, args.config.as_deref(), args.agents, args.level)?;
+    // Every controller is checked before any episode runs.
+    let mut prepared: Vec<Prepared> = specs
+        .iter()
+        .map(|spec| prepare(spec, &scenario, args.seed, args.greedy))
+        .collect::<anyhow::Result<_>>()?;
+    let mut curves = Vec::new();
+    for p in &mut prepared {
+        let records: Vec<EpisodeRecord> = (0..args.episodes as u64)
+            .map(|k| record_episode(p, args.seed + k))
+            .collect::<anyhow::Result<_>>()?;
+        let summary = EvalSummary::of(p.name.clone(), &p.world, args.seed, &records);
+        if args.json {
+            println!("{}", serde_json::to_string(&summary)?);
+        } else {
+            print_table(&summary);
+        }
+        curves.push(crate::plot::ComparisonCurves {
+            name: p.name.clone(),
+            formation_error: mean_by_step(records.iter().map(|r| &r.formation_error[..])),
+            progress: mean_by_step(records.iter().map(|r| &r.progress[..])),
+        });
     }
-    let summary = EvalSummary::of(ckpt.path.display().to_string(), level, args.seed, &all);
-    if args.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
-        print_table(&summary);
+    if let Some(path) = &args.plot {
+        crate::plot::plot_comparison(&curves, path)?;
+        eprintln!("wrote {}", path.display());
     }
     Ok(())
 }
 
+/// The mean over series at each index, over the series that reach it.
+fn mean_by_step<'a>(series: impl Iterator<Item = &'a [f64]>) -> Vec<f64> {
+    let (mut sum, mut count) = (Vec::<f64>::new(), Vec::<usize>::new());
+    for s in series {
+        if s.len() > sum.len() {
+            sum.resize(s.len(), 0.0);
+            count.resize(s.len(), 0);
+        }
+        for (t, &x) in s.iter().enumerate() {
+            sum[t] += x;
+            count[t] += 1;
+        }
+    }
+    sum.iter().zip(&count).map(|(s, &c)| s / c as f64).collect()
+}
+
 fn print_table(s: &EvalSummary) {
     println!(
-        "{} — level {}, {} episodes from seed {}",
-        s.checkpoint, s.level, s.episodes, s.seed
+        "{} — {} agents, level {}, {} episodes from seed {}",
+        s.controller, s.agents, s.level, s.episodes, s.seed
     );
+    let optional = |v: Option<f64>, unit: &str| v.map_or("—".into(), |v| format!("{v:.1}{unit}"));
     let rows = [
         (
-            "E/G, second half (mean)",
+            "E/G, whole episode",
+            format!("{:.4}", s.episode_formation_error_normalized),
+        ),
+        (
+            "E/G, second half",
             format!("{:.4}", s.mean_formation_error_normalized),
         ),
         (
             "E/G, final",
             format!("{:.4}", s.final_formation_error_normalized),
         ),
+        ("convergence step", optional(s.convergence_step_mean, "")),
+        (
+            "converged episodes",
+            format!("{:.1} %", 100.0 * s.converged_rate),
+        ),
         (
             "collision-free episodes",
             format!("{:.1} %", 100.0 * s.collision_free_rate),
         ),
         ("arrivals", format!("{:.1} %", 100.0 * s.arrival_rate)),
+        ("arrival time", optional(s.arrival_time_s_mean, " s")),
         (
             "progress toward the goal",
             format!("{:.3} m/s", s.mean_progress_mps),
@@ -218,24 +418,28 @@ fn print_table(s: &EvalSummary) {
 }
 
 pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
-    let (_, net, sim) = setup(&args.checkpoint, args.config.as_deref(), args.level)?;
-    let level = sim.scenario.level;
-    let mut world = World::new(Arc::new(WorldParams::new(sim)?), level, args.seed)?;
+    let spec = args
+        .controller
+        .clone()
+        .unwrap_or_else(|| ControllerSpec::Policy(args.checkpoint.clone()));
+    let specs = [spec];
+    let scenario = shared_scenario(&specs, args.config.as_deref(), None, args.level)?;
+    let mut prepared = prepare(&specs[0], &scenario, args.seed, args.greedy)?;
+    let world = &mut prepared.world;
     world.reset(args.seed);
-    let (every, frame_ms) = gif_timing(&world, args.render_every);
+    let (every, frame_ms) = gif_timing(world, args.render_every);
     if let Some(dir) = args.output.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let mut gif = GifRecorder::create(&args.output, frame_ms)?;
-    let stats =
-        PolicyDriver::new(net, (!args.greedy).then_some(args.seed))?.episode(&mut world, |w| {
-            if w.t() % every == 0 {
-                gif.add_frame(w)?;
-            }
-            Ok(())
-        })?;
+    let stats = run_episode(world, prepared.controller.as_mut(), |w| {
+        if w.t() % every == 0 {
+            gif.add_frame(w)?;
+        }
+        Ok(())
+    })?;
     if let Some(frame) = &args.frame {
-        save_frame(&world, frame)?;
+        save_frame(world, frame)?;
     }
     println!("{}", serde_json::to_string(&stats)?);
     eprintln!("wrote {}", args.output.display());
@@ -245,13 +449,72 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use actors::policy::{ActorCritic, log_softmax, zero_state};
     use actors::rollout::{Collector, CollectorSettings};
     use shm_schema::rollout_chunk::{ChunkLayout, carve};
+    use sim::controller::ObservationBuffers;
 
-    /// The driver sees what an actor sees: over one environment's first steps, the sampled
-    /// driver and the collector compute the same log-probabilities for the same world.
     #[test]
-    fn the_driver_computes_the_collectors_policy() {
+    fn controller_names_parse_and_unknown_ones_list_the_known() {
+        assert_eq!("mpc".parse(), Ok(ControllerSpec::Mpc));
+        assert_eq!("fuzzy".parse(), Ok(ControllerSpec::Fuzzy));
+        assert_eq!(
+            "policy:runs/a".parse(),
+            Ok(ControllerSpec::Policy("runs/a".into()))
+        );
+        assert_eq!(
+            "leader-follower:m.safetensors".parse(),
+            Ok(ControllerSpec::LeaderFollower("m.safetensors".into()))
+        );
+        let err = "pid".parse::<ControllerSpec>().unwrap_err();
+        assert!(err.contains("`pid`") && err.contains(KNOWN), "{err}");
+        assert!(
+            "policy:"
+                .parse::<ControllerSpec>()
+                .unwrap_err()
+                .contains("needs a checkpoint")
+        );
+    }
+
+    #[test]
+    fn convergence_is_the_step_after_the_last_one_above_the_bar() {
+        let record = |errors: &[f64]| EpisodeRecord {
+            stats: sim::EpisodeStats {
+                seed: 0,
+                level: 0,
+                length: 0,
+                return_total: 0.0,
+                return_form: 0.0,
+                return_navi: 0.0,
+                return_avoid: 0.0,
+                mean_formation_error_normalized: 0.0,
+                second_half_formation_error_normalized: 0.0,
+                final_formation_error_normalized: 0.0,
+                collisions: 0,
+                arrived: false,
+                mean_progress_mps: 0.0,
+                agents_at_end: 0,
+            },
+            formation_error: errors.to_vec(),
+            progress: Vec::new(),
+        };
+        assert_eq!(
+            record(&[0.5, 0.04, 0.2, 0.01, 0.02]).convergence_step(),
+            Some(3)
+        );
+        assert_eq!(record(&[0.01, 0.02]).convergence_step(), Some(0));
+        assert_eq!(record(&[0.01, 0.2]).convergence_step(), None);
+        assert_eq!(
+            mean_by_step([&[1.0, 2.0, 3.0][..], &[3.0][..]].into_iter()),
+            vec![2.0, 2.0, 3.0]
+        );
+    }
+
+    /// Evaluation sees what an actor sees: over one environment's first steps, the actor
+    /// network run on the world's observations, as `PolicyController` runs it, computes the
+    /// collector's log-probabilities for the collector's actions.
+    #[test]
+    fn the_evaluation_network_computes_the_collectors_policy() {
         let config = sim::SimConfig::default();
         let settings = CollectorSettings {
             config: config.clone(),

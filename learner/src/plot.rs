@@ -1,9 +1,14 @@
-//! Training curves of one run as PNG charts, drawn with the `plotters` crate from the run's
-//! `metrics.jsonl` (one JSON object per iteration, see `docs/METRICS.md`). Every chart has env
-//! steps on its x axis: formation error (mean, second half, final; E/G), episode return and its
-//! form/navi/avoid components, curriculum level, collision-free and arrival rates, and the PPO
-//! losses (policy loss, value loss, entropy). Iterations in which no episode finished carry
-//! `null` episode metrics; those points are skipped. Text uses the embedded DejaVu Sans font.
+//! Charts as PNG files, drawn with the `plotters` crate; text uses the embedded DejaVu Sans
+//! font.
+//!
+//! - [`plot_run`]: the training curves of one run from its `metrics.jsonl` (one JSON object per
+//!   iteration, see `docs/METRICS.md`), env steps on the x axis: formation error (mean, second
+//!   half, final; E/G), episode return and its form/navi/avoid components, curriculum level,
+//!   collision-free and arrival rates, and the PPO losses (policy loss, value loss, entropy).
+//!   Iterations in which no episode finished carry `null` episode metrics; those points are
+//!   skipped.
+//! - [`plot_comparison`]: controllers side by side (`relform eval --plot`, the paper's Fig. 4):
+//!   mean E/G and navigation reward against the episode step.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -54,12 +59,12 @@ enum YRange {
 }
 
 struct Chart {
-    file: &'static str,
     caption: &'static str,
+    x_label: &'static str,
     y_label: &'static str,
     y_range: YRange,
     legend: SeriesLabelPosition,
-    series: Vec<(&'static str, Vec<(f64, f64)>)>,
+    series: Vec<(String, Vec<(f64, f64)>)>,
 }
 
 /// Reads `metrics_path` and writes `formation_error.png`, `rewards.png`, `curriculum.png`,
@@ -78,13 +83,14 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
         steps.iter().copied().fold(f64::INFINITY, f64::min),
         steps.iter().copied().fold(f64::NEG_INFINITY, f64::max),
     );
-    let series = |field: fn(&Point) -> Option<f64>| -> Vec<(f64, f64)> {
+    let series = |label: &str, field: fn(&Point) -> Option<f64>| {
         let values = points.iter().map(|p| field(p).filter(|v| v.is_finite()));
-        steps
+        let points = steps
             .iter()
             .zip(values)
             .filter_map(|(&x, y)| Some((x, y?)))
-            .collect()
+            .collect();
+        (label.to_string(), points)
     };
     let level_steps = points.iter().enumerate().flat_map(|(i, p)| {
         let level = p.level as f64;
@@ -92,72 +98,162 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
         previous.into_iter().chain([(steps[i], level)])
     });
     let charts = [
-        Chart {
-            file: "formation_error.png",
-            caption: "Normalized formation error",
-            y_label: "E/G",
-            y_range: YRange::FromZero(0.05),
-            legend: SeriesLabelPosition::UpperRight,
-            series: vec![
-                ("mean", series(|p| p.formation_error_mean)),
-                ("second half", series(|p| p.formation_error_second_half)),
-                ("final", series(|p| p.formation_error_final)),
-            ],
-        },
-        Chart {
-            file: "rewards.png",
-            caption: "Episode return",
-            y_label: "return",
-            y_range: YRange::Data,
-            legend: SeriesLabelPosition::LowerRight,
-            series: vec![
-                ("total", series(|p| p.episode_return)),
-                ("formation", series(|p| p.return_form)),
-                ("navigation", series(|p| p.return_navi)),
-                ("avoidance", series(|p| p.return_avoid)),
-            ],
-        },
-        Chart {
-            file: "curriculum.png",
-            caption: "Curriculum level",
-            y_label: "level",
-            y_range: YRange::Levels(4),
-            legend: SeriesLabelPosition::LowerRight,
-            series: vec![("level", level_steps.collect())],
-        },
-        Chart {
-            file: "rates.png",
-            caption: "Episode outcomes",
-            y_label: "fraction of episodes",
-            y_range: YRange::Fixed(0.0, 1.0),
-            legend: SeriesLabelPosition::LowerRight,
-            series: vec![
-                ("collision-free", series(|p| p.collision_free_rate)),
-                ("arrived", series(|p| p.arrival_rate)),
-            ],
-        },
-        Chart {
-            file: "losses.png",
-            caption: "PPO losses",
-            y_label: "loss",
-            y_range: YRange::Data,
-            legend: SeriesLabelPosition::UpperRight,
-            series: vec![
-                ("policy loss", series(|p| p.policy_loss)),
-                ("value loss", series(|p| p.value_loss)),
-                ("entropy", series(|p| p.entropy)),
-            ],
-        },
+        (
+            "formation_error.png",
+            Chart {
+                caption: "Normalized formation error",
+                x_label: "env steps",
+                y_label: "E/G",
+                y_range: YRange::FromZero(0.05),
+                legend: SeriesLabelPosition::UpperRight,
+                series: vec![
+                    series("mean", |p| p.formation_error_mean),
+                    series("second half", |p| p.formation_error_second_half),
+                    series("final", |p| p.formation_error_final),
+                ],
+            },
+        ),
+        (
+            "rewards.png",
+            Chart {
+                caption: "Episode return",
+                x_label: "env steps",
+                y_label: "return",
+                y_range: YRange::Data,
+                legend: SeriesLabelPosition::LowerRight,
+                series: vec![
+                    series("total", |p| p.episode_return),
+                    series("formation", |p| p.return_form),
+                    series("navigation", |p| p.return_navi),
+                    series("avoidance", |p| p.return_avoid),
+                ],
+            },
+        ),
+        (
+            "curriculum.png",
+            Chart {
+                caption: "Curriculum level",
+                x_label: "env steps",
+                y_label: "level",
+                y_range: YRange::Levels(4),
+                legend: SeriesLabelPosition::LowerRight,
+                series: vec![("level".into(), level_steps.collect())],
+            },
+        ),
+        (
+            "rates.png",
+            Chart {
+                caption: "Episode outcomes",
+                x_label: "env steps",
+                y_label: "fraction of episodes",
+                y_range: YRange::Fixed(0.0, 1.0),
+                legend: SeriesLabelPosition::LowerRight,
+                series: vec![
+                    series("collision-free", |p| p.collision_free_rate),
+                    series("arrived", |p| p.arrival_rate),
+                ],
+            },
+        ),
+        (
+            "losses.png",
+            Chart {
+                caption: "PPO losses",
+                x_label: "env steps",
+                y_label: "loss",
+                y_range: YRange::Data,
+                legend: SeriesLabelPosition::UpperRight,
+                series: vec![
+                    series("policy loss", |p| p.policy_loss),
+                    series("value loss", |p| p.value_loss),
+                    series("entropy", |p| p.entropy),
+                ],
+            },
+        ),
     ];
     charts
         .iter()
-        .map(|chart| {
-            let path = out_dir.join(chart.file);
-            draw(chart, x_range, &path)
-                .with_context(|| format!("cannot draw {}", path.display()))?;
+        .map(|(file, chart)| {
+            let path = out_dir.join(file);
+            {
+                let root = BitMapBackend::new(&path, SIZE).into_drawing_area();
+                draw(&root, chart, x_range)
+                    .and_then(|()| {
+                        root.present()
+                            .map_err(|e| anyhow!("cannot write the PNG: {e}"))
+                    })
+                    .with_context(|| format!("cannot draw {}", path.display()))?;
+            }
             Ok(path)
         })
         .collect()
+}
+
+/// One controller's curves for [`plot_comparison`]: the mean over episodes at each step.
+pub struct ComparisonCurves {
+    pub name: String,
+    pub formation_error: Vec<f64>,
+    /// Navigation reward, m/s.
+    pub progress: Vec<f64>,
+}
+
+/// Writes one PNG with two charts side by side: E/G and navigation reward against the episode
+/// step, one line per controller.
+pub fn plot_comparison(curves: &[ComparisonCurves], path: &Path) -> Result<()> {
+    if curves.len() > COLORS.len() {
+        bail!(
+            "a comparison plot tells {} controllers apart, not {}",
+            COLORS.len(),
+            curves.len()
+        );
+    }
+    register_embedded_font()?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
+    }
+    let indexed = |values: &[f64]| -> Vec<(f64, f64)> {
+        values
+            .iter()
+            .enumerate()
+            .map(|(t, &y)| (t as f64, y))
+            .collect()
+    };
+    let longest = curves
+        .iter()
+        .map(|c| c.formation_error.len())
+        .max()
+        .unwrap_or(1);
+    let x_range = padded(0.0, longest.saturating_sub(1) as f64);
+    let charts = [
+        Chart {
+            caption: "Normalized formation error",
+            x_label: "step",
+            y_label: "E/G",
+            y_range: YRange::FromZero(0.05),
+            legend: SeriesLabelPosition::UpperRight,
+            series: curves
+                .iter()
+                .map(|c| (c.name.clone(), indexed(&c.formation_error)))
+                .collect(),
+        },
+        Chart {
+            caption: "Navigation reward",
+            x_label: "step",
+            y_label: "progress toward the destination (m/s)",
+            y_range: YRange::Data,
+            legend: SeriesLabelPosition::LowerRight,
+            series: curves
+                .iter()
+                .map(|c| (c.name.clone(), indexed(&c.progress)))
+                .collect(),
+        },
+    ];
+    let root = BitMapBackend::new(path, (2 * SIZE.0, SIZE.1)).into_drawing_area();
+    for (area, chart) in root.split_evenly((1, 2)).iter().zip(&charts) {
+        draw(area, chart, x_range).with_context(|| format!("cannot draw {}", path.display()))?;
+    }
+    root.present()
+        .map_err(|e| anyhow!("cannot write the PNG {}: {e}", path.display()))
 }
 
 fn read_points(path: &Path) -> Result<Vec<Point>> {
@@ -227,12 +323,15 @@ fn step_label(steps: f64, axis_max: f64) -> String {
     }
 }
 
-fn draw(chart: &Chart, (x_low, x_high): (f64, f64), path: &Path) -> Result<()> {
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+fn draw(
+    root: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    chart: &Chart,
+    (x_low, x_high): (f64, f64),
+) -> Result<()> {
     root.fill(&WHITE)
         .map_err(|e| anyhow!("cannot fill the background: {e}"))?;
     let (y_low, y_high) = y_range(chart);
-    let mut context = ChartBuilder::on(&root)
+    let mut context = ChartBuilder::on(root)
         .caption(chart.caption, ("sans-serif", 28))
         .margin(20)
         .margin_right(40)
@@ -244,7 +343,7 @@ fn draw(chart: &Chart, (x_low, x_high): (f64, f64), path: &Path) -> Result<()> {
     let whole = |y: &f64| format!("{y:.0}");
     let mut mesh = context.configure_mesh();
     mesh.x_label_formatter(&x_format)
-        .x_desc("env steps")
+        .x_desc(chart.x_label)
         .y_desc(chart.y_label)
         .label_style(("sans-serif", 15))
         .axis_desc_style(("sans-serif", 18));
@@ -267,7 +366,7 @@ fn draw(chart: &Chart, (x_low, x_high): (f64, f64), path: &Path) -> Result<()> {
                     .point_size(if points.len() == 1 { 4 } else { 0 }),
             )
             .map_err(|e| anyhow!("cannot draw the {label} series: {e}"))?
-            .label(*label)
+            .label(label.as_str())
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], color.stroke_width(2)));
         labelled += 1;
     }
@@ -281,8 +380,7 @@ fn draw(chart: &Chart, (x_low, x_high): (f64, f64), path: &Path) -> Result<()> {
             .draw()
             .map_err(|e| anyhow!("cannot draw the legend: {e}"))?;
     }
-    root.present()
-        .map_err(|e| anyhow!("cannot write the PNG: {e}"))
+    Ok(())
 }
 
 #[cfg(test)]

@@ -4,6 +4,7 @@ use anyhow::{Context, bail};
 use std::sync::Arc;
 
 use actors::RandomController;
+use actors::baselines::{FuzzyController, MpcController};
 use sim::render::{GifRecorder, save_frame};
 use sim::trace::TraceWriter;
 use sim::{Controller, SimConfig, World, WorldParams, run_episode};
@@ -44,7 +45,12 @@ pub(crate) fn run(args: &SimArgs) -> anyhow::Result<()> {
     let config = load_config(args.config.as_deref(), args.level)?;
     let mut controller: Box<dyn Controller> = match args.controller.as_str() {
         "random" => Box::new(RandomController::new(args.seed)),
-        other => bail!("unknown controller `{other}`: `relform sim` knows `random`"),
+        "mpc" => Box::new(MpcController::default()),
+        "fuzzy" => Box::new(FuzzyController::with_defaults(config.vehicle.dt)),
+        other => bail!(
+            "unknown controller `{other}`: `relform sim` knows `random`, `mpc` and `fuzzy` \
+             (`relform eval --controller` also runs trained policies)"
+        ),
     };
     let level = config.scenario.level;
     let params = Arc::new(WorldParams::new(config)?);

@@ -286,3 +286,141 @@ mod bench {
         assert!(lines[2]["agent_steps_per_s"].as_f64().unwrap() > 0.0);
     }
 }
+
+mod eval {
+    use super::*;
+    use std::sync::Arc;
+
+    const LEADER_FOLLOWER_MODEL: &str = "models/leader-follower-4-square.safetensors";
+
+    /// A short obstacle-free scenario: 4 agents, 15 s episodes.
+    fn short_scenario(dir: &Path) -> PathBuf {
+        let path = dir.join("short.toml");
+        std::fs::write(
+            &path,
+            "agents = 4\n[scenario]\nlevel = 0\nepisode_length = 150\n",
+        )
+        .unwrap();
+        path
+    }
+
+    /// Every baseline, for one short episode on an empty map, forms without a collision: its
+    /// final E/G is a fraction of the spawn's and under the convergence bar.
+    #[test]
+    fn each_baseline_forms_without_colliding_on_an_empty_map() {
+        let dir = scratch("baselines");
+        let seed = 21;
+        let spawn = {
+            let config = ::sim::SimConfig {
+                agents: 4,
+                ..Default::default()
+            };
+            let params = Arc::new(::sim::WorldParams::new(config).unwrap());
+            ::sim::World::new(params, 0, seed)
+                .unwrap()
+                .normalized_formation_error()
+        };
+        let controllers = [
+            "mpc".to_string(),
+            "fuzzy".to_string(),
+            format!("leader-follower:{}", repo(LEADER_FOLLOWER_MODEL).display()),
+        ];
+        let mut command = relform();
+        command
+            .args(["eval", "--config"])
+            .arg(short_scenario(&dir))
+            .args(["--episodes", "1", "--seed", &seed.to_string(), "--json"]);
+        for c in &controllers {
+            command.args(["--controller", c]);
+        }
+        let lines = json_lines(&command.output().unwrap());
+        assert_eq!(lines.len(), controllers.len());
+        for (l, name) in lines.iter().zip(&controllers) {
+            assert_eq!(l["controller"].as_str(), Some(name.as_str()));
+            assert_eq!(l["collision_free_rate"], 1.0, "{l}");
+            let end = l["final_formation_error_normalized"].as_f64().unwrap();
+            assert!(
+                end < 0.05 && end < 0.1 * spawn,
+                "{name}: E/G {spawn:.3} → {end:.3}"
+            );
+            for key in [
+                "mean_formation_error_normalized",
+                "arrival_rate",
+                "mean_progress_mps",
+                "convergence_step_mean",
+            ] {
+                assert!(l[key].is_number(), "`{key}` in {l}");
+            }
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// Bad controllers are refused before any episode runs, naming what does not fit.
+    #[test]
+    fn eval_refuses_unknown_controllers_and_checkpoints_that_do_not_fit() {
+        let run = |args: &[&str]| {
+            let out = relform().arg("eval").args(args).output().unwrap();
+            assert!(!out.status.success(), "{args:?} succeeded");
+            String::from_utf8_lossy(&out.stderr).to_string()
+        };
+        let err = run(&["--controller", "pid"]);
+        assert!(
+            err.contains("`pid`") && err.contains("leader-follower:RUN_DIR"),
+            "{err}"
+        );
+
+        let lf = repo(LEADER_FOLLOWER_MODEL);
+        let err = run(&["--controller", &format!("policy:{}", lf.display())]);
+        assert!(
+            err.contains("LeaderFollower task") && err.contains("Formation"),
+            "{err}"
+        );
+
+        let model = repo("models/mpe-4-square.safetensors");
+        let err = run(&[
+            "--controller",
+            &format!("policy:{}", model.display()),
+            "--agents",
+            "3",
+        ]);
+        assert!(
+            err.contains("3 agents, 3 observation slots of 14 floats")
+                && err.contains("4 agents, 4 observation slots of 18 floats"),
+            "{err}"
+        );
+    }
+
+    /// `--plot` draws every controller's curves into one PNG.
+    #[test]
+    fn eval_plots_the_controllers_side_by_side() {
+        let dir = scratch("compare-plot");
+        let png = dir.join("compare.png");
+        let out = relform()
+            .args(["eval", "--config"])
+            .arg(short_scenario(&dir))
+            .args([
+                "--controller",
+                "mpc",
+                "--controller",
+                "fuzzy",
+                "--episodes",
+                "1",
+            ])
+            .arg("--plot")
+            .arg(&png)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            stdout.contains("mpc —") && stdout.contains("fuzzy —"),
+            "{stdout}"
+        );
+        assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
