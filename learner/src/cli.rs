@@ -165,6 +165,9 @@ pub struct EvalArgs {
     /// One JSON object per controller instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// Also write the Markdown table to this file (with `--json`, for a record of both).
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
     /// A PNG of mean E/G and navigation reward against the step, every controller on it.
     #[arg(long)]
     pub plot: Option<PathBuf>,

@@ -104,7 +104,7 @@ impl ControllerSpec {
 }
 
 /// A controller ready to run, with the world it runs in.
-pub struct Prepared {
+struct Prepared {
     pub name: String,
     pub world: World,
     pub controller: Box<dyn Controller>,
@@ -142,7 +142,7 @@ fn shared_scenario(
 
 /// Builds `spec`'s controller and world in `scenario`. A checkpoint must have been trained for
 /// the controller's task, on observations of the scenario's layout.
-pub fn prepare(
+fn prepare(
     spec: &ControllerSpec,
     scenario: &SimConfig,
     seed: u64,
@@ -207,7 +207,7 @@ pub fn prepare(
 
 /// One episode's statistics and its E/G and navigation reward at every step (step 0 is the
 /// start).
-pub struct EpisodeRecord {
+struct EpisodeRecord {
     pub stats: EpisodeStats,
     pub formation_error: Vec<f64>,
     /// Mean r_navi over the active agents per second, m/s.
@@ -227,7 +227,7 @@ impl EpisodeRecord {
 }
 
 /// Runs episode `seed` of `prepared`, recording it.
-pub fn record_episode(prepared: &mut Prepared, seed: u64) -> anyhow::Result<EpisodeRecord> {
+fn record_episode(prepared: &mut Prepared, seed: u64) -> anyhow::Result<EpisodeRecord> {
     let world = &mut prepared.world;
     world.reset(seed);
     let dt = world.params().kinematics.dt as f64;
@@ -247,7 +247,7 @@ pub fn record_episode(prepared: &mut Prepared, seed: u64) -> anyhow::Result<Epis
 }
 
 /// What `relform eval --json` prints, one object per controller.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct EvalSummary {
     pub controller: String,
     pub agents: usize,
@@ -331,7 +331,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .iter()
         .map(|spec| prepare(spec, &scenario, args.seed, args.greedy))
         .collect::<anyhow::Result<_>>()?;
-    let mut curves = Vec::new();
+    let (mut summaries, mut curves) = (Vec::new(), Vec::new());
     for p in &mut prepared {
         let records: Vec<EpisodeRecord> = (0..args.episodes as u64)
             .map(|k| record_episode(p, args.seed + k))
@@ -339,14 +339,20 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let summary = EvalSummary::of(p.name.clone(), &p.world, args.seed, &records);
         if args.json {
             println!("{}", serde_json::to_string(&summary)?);
-        } else {
-            print_table(&summary);
         }
+        summaries.push(summary);
         curves.push(crate::plot::ComparisonCurves {
             name: p.name.clone(),
             formation_error: mean_by_step(records.iter().map(|r| &r.formation_error[..])),
             progress: mean_by_step(records.iter().map(|r| &r.progress[..])),
         });
+    }
+    let table = markdown_table(&summaries);
+    if !args.json {
+        print!("{table}");
+    }
+    if let Some(path) = &args.markdown {
+        std::fs::write(path, &table).with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.plot {
         crate::plot::plot_comparison(&curves, path)?;
@@ -371,50 +377,111 @@ fn mean_by_step<'a>(series: impl Iterator<Item = &'a [f64]>) -> Vec<f64> {
     sum.iter().zip(&count).map(|(s, &c)| s / c as f64).collect()
 }
 
-fn print_table(s: &EvalSummary) {
-    println!(
-        "{} — {} agents, level {}, {} episodes from seed {}",
-        s.controller, s.agents, s.level, s.episodes, s.seed
+/// Which value of a column is best.
+#[derive(Clone, Copy)]
+enum Best {
+    Lowest,
+    Highest,
+}
+
+/// One row per controller; in each column the best value is bold (several when tied at the
+/// printed precision). A column without any value (no episode converged, none arrived) reads —.
+pub fn markdown_table(summaries: &[EvalSummary]) -> String {
+    type Column = (
+        &'static str,
+        Best,
+        fn(&EvalSummary) -> Option<f64>,
+        fn(f64) -> String,
     );
-    let optional = |v: Option<f64>, unit: &str| v.map_or("—".into(), |v| format!("{v:.1}{unit}"));
-    let rows = [
+    let percent = |v: f64| format!("{:.0} %", 100.0 * v);
+    let columns: [Column; 9] = [
         (
-            "E/G, whole episode",
-            format!("{:.4}", s.episode_formation_error_normalized),
+            "E/G, episode",
+            Best::Lowest,
+            |s| Some(s.episode_formation_error_normalized),
+            |v| format!("{v:.4}"),
         ),
         (
             "E/G, second half",
-            format!("{:.4}", s.mean_formation_error_normalized),
+            Best::Lowest,
+            |s| Some(s.mean_formation_error_normalized),
+            |v| format!("{v:.4}"),
         ),
         (
             "E/G, final",
-            format!("{:.4}", s.final_formation_error_normalized),
-        ),
-        ("convergence step", optional(s.convergence_step_mean, "")),
-        (
-            "converged episodes",
-            format!("{:.1} %", 100.0 * s.converged_rate),
+            Best::Lowest,
+            |s| Some(s.final_formation_error_normalized),
+            |v| format!("{v:.4}"),
         ),
         (
-            "collision-free episodes",
-            format!("{:.1} %", 100.0 * s.collision_free_rate),
+            "convergence step",
+            Best::Lowest,
+            |s| s.convergence_step_mean,
+            |v| format!("{v:.1}"),
         ),
-        ("arrivals", format!("{:.1} %", 100.0 * s.arrival_rate)),
-        ("arrival time", optional(s.arrival_time_s_mean, " s")),
         (
-            "progress toward the goal",
-            format!("{:.3} m/s", s.mean_progress_mps),
+            "converged",
+            Best::Highest,
+            |s| Some(s.converged_rate),
+            percent,
         ),
-        ("return", format!("{:.2}", s.mean_return)),
         (
-            "collisions per episode",
-            format!("{:.2}", s.mean_collisions),
+            "collision-free",
+            Best::Highest,
+            |s| Some(s.collision_free_rate),
+            percent,
         ),
-        ("episode length (steps)", format!("{:.1}", s.mean_length)),
+        ("arrived", Best::Highest, |s| Some(s.arrival_rate), percent),
+        (
+            "arrival time (s)",
+            Best::Lowest,
+            |s| s.arrival_time_s_mean,
+            |v| format!("{v:.1}"),
+        ),
+        (
+            "navigation (m/s)",
+            Best::Highest,
+            |s| Some(s.mean_progress_mps),
+            |v| format!("{v:.3}"),
+        ),
     ];
-    for (name, value) in rows {
-        println!("  {name:<26} {value:>12}");
+    let mut out = String::from("| controller |");
+    for (name, ..) in &columns {
+        out += &format!(" {name} |");
     }
+    out += "\n|---|";
+    out += &"---:|".repeat(columns.len());
+    out += "\n";
+    for s in summaries {
+        out += &format!("| {} |", s.controller);
+        for &(_, best, value, format) in &columns {
+            let shown = |s: &EvalSummary| value(s).map(format);
+            let best_shown = summaries
+                .iter()
+                .filter_map(|o| value(o).map(|v| (v, shown(o))))
+                .reduce(|a, b| match best {
+                    Best::Lowest if b.0 < a.0 => b,
+                    Best::Highest if b.0 > a.0 => b,
+                    _ => a,
+                })
+                .and_then(|(_, text)| text);
+            out += &match shown(s) {
+                Some(text) if summaries.len() > 1 && Some(&text) == best_shown.as_ref() => {
+                    format!(" **{text}** |")
+                }
+                Some(text) => format!(" {text} |"),
+                None => " — |".to_string(),
+            };
+        }
+        out += "\n";
+    }
+    if let Some(s) = summaries.first() {
+        out += &format!(
+            "\n{} agents, level {}, {} episodes from seed {}; best of each column in bold.\n",
+            s.agents, s.level, s.episodes, s.seed
+        );
+    }
+    out
 }
 
 pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
@@ -507,6 +574,43 @@ mod tests {
         assert_eq!(
             mean_by_step([&[1.0, 2.0, 3.0][..], &[3.0][..]].into_iter()),
             vec![2.0, 2.0, 3.0]
+        );
+    }
+
+    /// The best of each column is bold, whichever way is better; a column without values
+    /// reads —.
+    #[test]
+    fn the_table_marks_the_best_of_each_column() {
+        let a = EvalSummary {
+            controller: "a".into(),
+            mean_formation_error_normalized: 0.01,
+            collision_free_rate: 0.9,
+            mean_progress_mps: 0.5,
+            ..Default::default()
+        };
+        let b = EvalSummary {
+            controller: "b".into(),
+            mean_formation_error_normalized: 0.02,
+            collision_free_rate: 1.0,
+            mean_progress_mps: 0.8,
+            convergence_step_mean: Some(12.0),
+            ..Default::default()
+        };
+        let table = markdown_table(&[a, b]);
+        let rows: Vec<&str> = table.lines().collect();
+        let cells =
+            |row: &str| -> Vec<String> { row.split('|').map(|c| c.trim().to_string()).collect() };
+        let (ra, rb) = (cells(rows[2]), cells(rows[3]));
+        // Columns: controller, E/G episode, second half, final, convergence, …
+        assert_eq!(ra[3], "**0.0100**");
+        assert_eq!(rb[3], "0.0200");
+        assert_eq!((ra[5].as_str(), rb[5].as_str()), ("—", "**12.0**"));
+        assert_eq!((ra[7].as_str(), rb[7].as_str()), ("90 %", "**100 %**"));
+        assert_eq!((ra[10].as_str(), rb[10].as_str()), ("0.500", "**0.800**"));
+        // A tie is bold on both rows.
+        assert_eq!(
+            (ra[2].as_str(), rb[2].as_str()),
+            ("**0.0000**", "**0.0000**")
         );
     }
 

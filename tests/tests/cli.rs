@@ -15,14 +15,19 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-/// The JSON objects a successful command printed, one per line (its stderr on failure).
-fn json_lines(out: &std::process::Output) -> Vec<serde_json::Value> {
+/// What a successful command printed (its stderr on failure).
+fn stdout_of(out: &std::process::Output) -> String {
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    String::from_utf8_lossy(&out.stdout)
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The JSON objects a successful command printed, one per line.
+fn json_lines(out: &std::process::Output) -> Vec<serde_json::Value> {
+    stdout_of(out)
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
@@ -50,11 +55,7 @@ mod sim {
             .arg(&frame)
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        stdout_of(&out);
 
         let lines: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
             .unwrap()
@@ -410,15 +411,10 @@ mod eval {
             .arg(&png)
             .output()
             .unwrap();
+        let table = stdout_of(&out);
         assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            stdout.contains("mpc —") && stdout.contains("fuzzy —"),
-            "{stdout}"
+            table.contains("| mpc |") && table.contains("| fuzzy |"),
+            "{table}"
         );
         assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
         std::fs::remove_dir_all(&dir).ok();
