@@ -87,6 +87,22 @@ impl fmt::Display for ControllerSpec {
 }
 
 impl ControllerSpec {
+    /// A short name for tables and figures: the kind and the checkpoint's file or directory
+    /// name (`policy:mpe-4-square`); the JSON keeps the whole spec.
+    fn label(&self) -> String {
+        let stem = |p: &Path| {
+            p.file_stem().map_or_else(
+                || p.display().to_string(),
+                |s| s.to_string_lossy().into_owned(),
+            )
+        };
+        match self {
+            ControllerSpec::Policy(p) => format!("policy:{}", stem(p)),
+            ControllerSpec::LeaderFollower(p) => format!("leader-follower:{}", stem(p)),
+            other => other.to_string(),
+        }
+    }
+
     fn checkpoint(&self) -> Option<&Path> {
         match self {
             ControllerSpec::Policy(p) | ControllerSpec::LeaderFollower(p) => Some(p),
@@ -105,7 +121,7 @@ impl ControllerSpec {
 
 /// A controller ready to run, with the world it runs in.
 struct Prepared {
-    pub name: String,
+    spec: ControllerSpec,
     pub world: World,
     pub controller: Box<dyn Controller>,
 }
@@ -199,7 +215,7 @@ fn prepare(
     let level = sim.scenario.level;
     let world = World::new(Arc::new(WorldParams::new(sim)?), level, seed)?;
     Ok(Prepared {
-        name: spec.to_string(),
+        spec: spec.clone(),
         world,
         controller,
     })
@@ -249,7 +265,10 @@ fn record_episode(prepared: &mut Prepared, seed: u64) -> anyhow::Result<EpisodeR
 /// What `relform eval --json` prints, one object per controller.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct EvalSummary {
+    /// The controller as `--controller` named it.
     pub controller: String,
+    /// Its short name in tables and figures.
+    pub label: String,
     pub agents: usize,
     pub level: usize,
     pub seed: u64,
@@ -275,7 +294,7 @@ pub struct EvalSummary {
 }
 
 impl EvalSummary {
-    fn of(controller: String, world: &World, seed: u64, all: &[EpisodeRecord]) -> Self {
+    fn of(spec: &ControllerSpec, world: &World, seed: u64, all: &[EpisodeRecord]) -> Self {
         let n = all.len().max(1) as f64;
         let mean =
             |f: &dyn Fn(&EpisodeStats) -> f64| all.iter().map(|r| f(&r.stats)).sum::<f64>() / n;
@@ -293,7 +312,8 @@ impl EvalSummary {
             .map(|r| r.stats.length as f64 * dt)
             .collect();
         EvalSummary {
-            controller,
+            controller: spec.to_string(),
+            label: spec.label(),
             agents: world.agents(),
             level: world.level(),
             seed,
@@ -336,13 +356,13 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let records: Vec<EpisodeRecord> = (0..args.episodes as u64)
             .map(|k| record_episode(p, args.seed + k))
             .collect::<anyhow::Result<_>>()?;
-        let summary = EvalSummary::of(p.name.clone(), &p.world, args.seed, &records);
+        let summary = EvalSummary::of(&p.spec, &p.world, args.seed, &records);
         if args.json {
             println!("{}", serde_json::to_string(&summary)?);
         }
         summaries.push(summary);
         curves.push(crate::plot::ComparisonCurves {
-            name: p.name.clone(),
+            name: p.spec.label(),
             formation_error: mean_by_step(records.iter().map(|r| &r.formation_error[..])),
             progress: mean_by_step(records.iter().map(|r| &r.progress[..])),
         });
@@ -453,7 +473,7 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
     out += &"---:|".repeat(columns.len());
     out += "\n";
     for s in summaries {
-        out += &format!("| {} |", s.controller);
+        out += &format!("| {} |", s.label);
         for &(_, best, value, format) in &columns {
             let shown = |s: &EvalSummary| value(s).map(format);
             let best_shown = summaries
@@ -529,6 +549,8 @@ mod tests {
             "policy:runs/a".parse(),
             Ok(ControllerSpec::Policy("runs/a".into()))
         );
+        let lf: ControllerSpec = "leader-follower:models/lf.safetensors".parse().unwrap();
+        assert_eq!(lf.label(), "leader-follower:lf");
         assert_eq!(
             "leader-follower:m.safetensors".parse(),
             Ok(ControllerSpec::LeaderFollower("m.safetensors".into()))
@@ -582,14 +604,14 @@ mod tests {
     #[test]
     fn the_table_marks_the_best_of_each_column() {
         let a = EvalSummary {
-            controller: "a".into(),
+            label: "a".into(),
             mean_formation_error_normalized: 0.01,
             collision_free_rate: 0.9,
             mean_progress_mps: 0.5,
             ..Default::default()
         };
         let b = EvalSummary {
-            controller: "b".into(),
+            label: "b".into(),
             mean_formation_error_normalized: 0.02,
             collision_free_rate: 1.0,
             mean_progress_mps: 0.8,
