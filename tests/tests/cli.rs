@@ -373,7 +373,7 @@ mod eval {
         let lf = repo(LEADER_FOLLOWER_MODEL);
         let err = run(&["--controller", &format!("policy:{}", lf.display())]);
         assert!(
-            err.contains("LeaderFollower task") && err.contains("Formation"),
+            err.contains("scenario.task = `leader_follower`") && err.contains("needs `formation`"),
             "{err}"
         );
 
