@@ -44,6 +44,11 @@ impl PolicyShape {
             actions: params.actions.len(),
         }
     }
+
+    /// Agent slots N_max (a shared observation is one observation per slot).
+    pub fn slots(&self) -> usize {
+        self.shared_width / self.obs_width.max(1)
+    }
 }
 
 /// Fixed per-feature factors each network applies to its input before the input LayerNorm

@@ -5,7 +5,7 @@ use std::ffi::OsString;
 use std::path::PathBuf;
 
 use crate::evaluate::ControllerSpec;
-use crate::{bench, evaluate, plot, simulate, train};
+use crate::{bench, drive, evaluate, plot, simulate, train};
 
 pub use actor_args::{ActorArgs, ActorLaunch};
 
@@ -32,6 +32,9 @@ enum Command {
     Export(ExportArgs),
     /// Run episodes under a controller; write a JSON-lines trace and pictures.
     Sim(SimArgs),
+    /// Run one vehicle's policy: observation messages in (stdin or UDP), commands out
+    /// (docs/DEPLOY.md).
+    Drive(DriveArgs),
     /// Measure throughput; prints one JSON object per line.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -171,6 +174,9 @@ pub struct EvalArgs {
     /// A PNG of mean E/G and navigation reward against the step, every controller on it.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Write every episode as a JSON-lines trace (docs/TRACE.md); one controller only.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
 }
 
 /// Options of `relform render`.
@@ -202,6 +208,31 @@ pub struct RenderArgs {
     /// Draw every k-th step (default: at most 100 frames); it plays in real time either way.
     #[arg(long)]
     pub render_every: Option<u32>,
+}
+
+/// Options of `relform drive`.
+#[derive(Args, Debug, Clone)]
+pub struct DriveArgs {
+    /// A run directory or a checkpoint file of a formation policy.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// This vehicle's agent slot (0-based), the index the policy was trained with.
+    #[arg(long)]
+    pub agent: usize,
+    /// Seconds between decisions, on the messages' `time` (default: the training scenario's
+    /// decision period).
+    #[arg(long)]
+    pub period_s: Option<f64>,
+    /// Seed of the action sampling; the same as `relform eval --seed` gives the same draws.
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Take the most probable action instead of sampling.
+    #[arg(long)]
+    pub greedy: bool,
+    /// Read datagrams on this UDP address (e.g. 127.0.0.1:7400) and answer each sender,
+    /// instead of stdin and stdout.
+    #[arg(long)]
+    pub udp: Option<String>,
 }
 
 /// Options of `relform plot`.
@@ -264,6 +295,7 @@ where
         }
         Command::Export(args) => crate::checkpoint::export(&args.checkpoint, &args.output),
         Command::Sim(args) => simulate::run(&args),
+        Command::Drive(args) => drive::run(&args),
         Command::Bench(BenchCommand::Sim(args)) => bench::sim(&args),
         Command::Bench(BenchCommand::Transport(args)) => bench::transport(&args),
         Command::Bench(BenchCommand::Train(args)) => bench::train(&args),

@@ -28,6 +28,7 @@ use actors::PolicyController;
 use actors::baselines::{FuzzyController, MpcController};
 use sim::config::Task;
 use sim::render::{GifRecorder, save_frame};
+use sim::trace::TraceWriter;
 use sim::{Controller, EpisodeStats, SimConfig, World, WorldParams, run_episode};
 
 use crate::checkpoint::Checkpoint;
@@ -242,13 +243,23 @@ impl EpisodeRecord {
     }
 }
 
-/// Runs episode `seed` of `prepared`, recording it.
-fn record_episode(prepared: &mut Prepared, seed: u64) -> anyhow::Result<EpisodeRecord> {
+/// Runs episode `seed` of `prepared`, recording it (and tracing it into `trace`).
+fn record_episode(
+    prepared: &mut Prepared,
+    seed: u64,
+    mut trace: Option<&mut TraceWriter>,
+) -> anyhow::Result<EpisodeRecord> {
     let world = &mut prepared.world;
     world.reset(seed);
+    if let Some(t) = trace.as_deref_mut() {
+        t.episode(world)?;
+    }
     let dt = world.params().kinematics.dt as f64;
     let (mut formation_error, mut progress) = (Vec::new(), Vec::new());
     let stats = run_episode(world, prepared.controller.as_mut(), |w| {
+        if let Some(t) = trace.as_deref_mut() {
+            t.step(w)?;
+        }
         formation_error.push(w.normalized_formation_error());
         let active: Vec<usize> = (0..w.agents()).filter(|&i| w.is_active(i)).collect();
         let navi: f64 = active.iter().map(|&i| w.reward(i).navi as f64).sum();
@@ -351,10 +362,15 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .iter()
         .map(|spec| prepare(spec, &scenario, args.seed, args.greedy))
         .collect::<anyhow::Result<_>>()?;
+    let mut trace = match (&args.trace, prepared.len()) {
+        (None, _) => None,
+        (Some(path), 1) => Some(TraceWriter::create(path)?),
+        (Some(_), n) => bail!("--trace records one controller's episodes, not {n} controllers'"),
+    };
     let (mut summaries, mut curves) = (Vec::new(), Vec::new());
     for p in &mut prepared {
         let records: Vec<EpisodeRecord> = (0..args.episodes as u64)
-            .map(|k| record_episode(p, args.seed + k))
+            .map(|k| record_episode(p, args.seed + k, trace.as_mut()))
             .collect::<anyhow::Result<_>>()?;
         let summary = EvalSummary::of(&p.spec, &p.world, args.seed, &records);
         if args.json {
@@ -366,6 +382,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             formation_error: mean_by_step(records.iter().map(|r| &r.formation_error[..])),
             progress: mean_by_step(records.iter().map(|r| &r.progress[..])),
         });
+    }
+    if let Some(t) = trace {
+        t.finish()?;
     }
     let table = markdown_table(&summaries);
     if !args.json {

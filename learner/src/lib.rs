@@ -3,8 +3,10 @@
 //! [`train`] runs the loop: [`transport`] receives rollout chunks from the actor processes in
 //! shared memory, [`mappo`] updates the networks ([`gae`], [`popart`], [`optim`]),
 //! [`curriculum`] raises the obstacle level, [`metrics`] and [`checkpoint`] record the run
-//! ([`run_config`] is what it is made of). [`evaluate`] drives trained policies, [`plot`] draws
-//! a run's curves; `relform sim` and `relform bench` drive the simulator and measure throughput.
+//! ([`run_config`] is what it is made of). [`evaluate`] drives trained policies and the
+//! baselines, [`plot`] draws a run's curves, [`drive`] runs one real vehicle's policy (and the
+//! simulator standing in for the cars); `relform sim` and `relform bench` drive the simulator
+//! and measure throughput.
 
 /// mimalloc instead of glibc's allocator in every program built on this crate (`relform` and
 /// the test binary alike): the learner's tensors are larger than glibc's mmap threshold, so
@@ -18,6 +20,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod curriculum;
+pub mod drive;
 pub mod evaluate;
 pub mod gae;
 pub mod mappo;

@@ -1,0 +1,431 @@
+//! The decentralized runtime of ONE vehicle (paper §IV-D): a trained policy deciding alone from
+//! that vehicle's relative observations, as on the paper's Ackermann cars (1 Hz decisions, the
+//! 100 Hz control loop below it is the car's).
+//!
+//! It reads one JSON message per line (or per UDP datagram) and answers each with one command
+//! line. The format is docs/DEPLOY.md's; in short, a message is
+//!
+//! ```json
+//! {"time": 3.0, "neighbours": [{"range": 0.81, "bearing": 1.05}, null],
+//!  "destination": {"range": 4.6, "bearing": -0.12}, "lidar": {"range": 0.52, "bearing": 0.4}}
+//! ```
+//!
+//! with one `neighbours` entry per other slot of the policy (N_max − 1, in the other agents'
+//! index order; `null` for a neighbour not heard, which is a masked slot, not an error), the
+//! destination, and the lidar's shortest return (`null` when nothing is within range) or the
+//! whole `scan` (one range per ray, evenly over 2π from the heading, counter-clockwise). Ranges
+//! are in m, bearings in rad in the vehicle's frame, positive to the left. `"reset": true`
+//! starts an episode (zero recurrent state); the first message does too. The observation row is
+//! built exactly as the simulator builds it (`sim::ObsLayout`, `sim::World::observe`).
+//!
+//! A decision is taken on the first message and then on the first message whose `time` is at
+//! least one decision period after the last decision (every message, when messages carry no
+//! time); in between, the last command is repeated with `"decided": false`. A message that
+//! cannot be read (bad JSON, a missing or unknown field, the wrong number of neighbours, a
+//! non-finite value) is answered with the stop command and the error, and the same error goes to
+//! stderr naming the field; the runtime keeps reading.
+
+use serde::{Deserialize, Serialize};
+use std::io::{BufRead, Write};
+use std::net::UdpSocket;
+
+use sim::kinematics::ActionTable;
+use sim::lidar::Lidar;
+use sim::{ObsLayout, SimConfig, World};
+
+use crate::policy::ActorCritic;
+use crate::policy_controller::RecurrentPolicy;
+
+/// A range and bearing, m and rad.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RangeBearing {
+    pub range: f32,
+    pub bearing: f32,
+}
+
+/// One observation message (module docs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Message {
+    /// Seconds on the vehicle's clock; decisions are one period apart.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time: Option<f64>,
+    /// This message starts an episode.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reset: bool,
+    pub neighbours: Vec<Option<RangeBearing>>,
+    pub destination: RangeBearing,
+    /// The shortest lidar return; absent or `null`: nothing within range (or see `scan`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lidar: Option<RangeBearing>,
+    /// The whole scan instead of `lidar`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scan: Option<Vec<f32>>,
+}
+
+impl Message {
+    /// The message a car would send for agent `i` of `world`: its observation row `obs` (as
+    /// `World::observe` wrote it) read back into ranges and bearings, with the lidar's shortest
+    /// return as the world found it. The hardware-in-the-loop stand-in sends these.
+    pub fn observed(world: &World, obs: &[f32], i: usize) -> Message {
+        let layout = world.params().layout;
+        let row = &obs[i * layout.width()..(i + 1) * layout.width()];
+        let read = |block: &[f32]| RangeBearing {
+            range: block[0],
+            bearing: block[2].atan2(block[1]),
+        };
+        Message {
+            time: Some(world.t() as f64 * world.params().kinematics.dt as f64),
+            reset: world.t() == 0,
+            neighbours: (0..layout.slots() - 1)
+                .map(|k| {
+                    let block = &row[layout.neighbour(k)];
+                    (block[3] == 1.0).then(|| read(block))
+                })
+                .collect(),
+            destination: read(&row[layout.destination()]),
+            lidar: world.lidar_nearest(i).map(|hit| RangeBearing {
+                range: hit.distance,
+                bearing: hit.bearing,
+            }),
+            scan: None,
+        }
+    }
+}
+
+/// One command: the action index and the (speed, steering) it means, m/s and rad (rad/s for a
+/// unicycle).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Command {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time: Option<f64>,
+    pub action: u32,
+    pub v: f32,
+    pub steer: f32,
+    /// Whether this message brought a new decision (false: the last command, held).
+    pub decided: bool,
+    /// Why the vehicle was told to stop.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// A vehicle runtime that cannot start.
+#[derive(Debug, thiserror::Error)]
+pub enum DriveError {
+    #[error("--agent {agent}: the policy has slots 0..{slots}")]
+    Agent { agent: usize, slots: usize },
+    #[error(
+        "the action table (vehicle.actions) has no stop row [0, 0], which the runtime sends on bad input"
+    )]
+    NoStop,
+    #[error("the decision period must be a finite number of seconds > 0, got {0}")]
+    Period(f64),
+    #[error(transparent)]
+    Network(#[from] candle_core::Error),
+}
+
+/// One vehicle's policy, recurrent state and last command.
+pub struct VehicleRuntime {
+    policy: RecurrentPolicy,
+    agent: usize,
+    layout: ObsLayout,
+    lidar: Lidar,
+    actions: ActionTable,
+    stop: u32,
+    period_s: f64,
+    last_decision: Option<f64>,
+    held: Option<Command>,
+    obs: Vec<f32>,
+}
+
+impl VehicleRuntime {
+    /// The runtime of slot `agent` for `net`, trained in scenario `config`; `period_s` defaults
+    /// to the scenario's decision period; `sample_seed` samples actions as `relform eval --seed`
+    /// does for that slot, `None` takes the most probable.
+    pub fn new(
+        net: ActorCritic,
+        config: &SimConfig,
+        agent: usize,
+        period_s: Option<f64>,
+        sample_seed: Option<u64>,
+    ) -> Result<Self, DriveError> {
+        let layout = ObsLayout::new(config.slots());
+        if agent >= layout.slots() {
+            return Err(DriveError::Agent {
+                agent,
+                slots: layout.slots(),
+            });
+        }
+        let stop = config
+            .vehicle
+            .actions
+            .iter()
+            .position(|row| *row == [0.0, 0.0])
+            .ok_or(DriveError::NoStop)? as u32;
+        let period_s = period_s.unwrap_or(config.vehicle.dt as f64);
+        if !(period_s.is_finite() && period_s > 0.0) {
+            return Err(DriveError::Period(period_s));
+        }
+        Ok(VehicleRuntime {
+            policy: RecurrentPolicy::new(net, sample_seed)?,
+            agent,
+            lidar: Lidar::new(config.lidar.rays, config.lidar.range),
+            actions: ActionTable::new(&config.vehicle),
+            obs: vec![0.0; layout.slots() * layout.width()],
+            layout,
+            stop,
+            period_s,
+            last_decision: None,
+            held: None,
+        })
+    }
+
+    /// The answer to one message line; `Err` carries the stop command and the error.
+    pub fn handle_line(&mut self, line: &str) -> Result<Command, Command> {
+        let parsed =
+            serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(line))
+                .map_err(|e| {
+                    let path = e.path().to_string();
+                    if path == "." {
+                        e.into_inner().to_string()
+                    } else {
+                        format!("field `{path}`: {}", e.into_inner())
+                    }
+                });
+        let result = parsed.and_then(|m: Message| self.handle(&m));
+        result.map_err(|error| self.stop_command(error))
+    }
+
+    /// The answer to one message, or what is wrong with it.
+    pub fn handle(&mut self, message: &Message) -> Result<Command, String> {
+        // Every message is checked, also those answered with the held command.
+        self.observe(message)?;
+        if message.reset {
+            self.policy.begin_episode();
+            self.last_decision = None;
+            self.held = None;
+        }
+        if let (Some(held), Some(last), Some(now)) = (&self.held, self.last_decision, message.time)
+            && now < last + self.period_s - 1e-9
+        {
+            return Ok(Command {
+                time: message.time,
+                decided: false,
+                ..held.clone()
+            });
+        }
+        let action = self
+            .policy
+            .decide(&self.obs)
+            .map_err(|e| format!("the policy failed: {e}"))?[self.agent];
+        let [v, steer] = self
+            .actions
+            .command(action, 0, self.agent)
+            .map_err(|e| e.to_string())?;
+        let command = Command {
+            time: message.time,
+            action,
+            v,
+            steer,
+            decided: true,
+            error: None,
+        };
+        self.last_decision = message.time;
+        self.held = Some(command.clone());
+        Ok(command)
+    }
+
+    /// The stop command, reporting `error`; the next message decides afresh.
+    fn stop_command(&mut self, error: String) -> Command {
+        self.held = None;
+        Command {
+            time: None,
+            action: self.stop,
+            v: 0.0,
+            steer: 0.0,
+            decided: false,
+            error: Some(error),
+        }
+    }
+
+    /// Writes the message into this vehicle's observation row, as `sim::World::observe` does.
+    fn observe(&mut self, m: &Message) -> Result<(), String> {
+        let (layout, w) = (self.layout, self.layout.width());
+        let expected = layout.slots() - 1;
+        if m.neighbours.len() != expected {
+            return Err(format!(
+                "field `neighbours`: {} entries, the policy has {expected} neighbour slots (N_max − 1)",
+                m.neighbours.len()
+            ));
+        }
+        let checked = |field: String, rb: &RangeBearing| -> Result<[f32; 3], String> {
+            if !(rb.range.is_finite() && rb.range >= 0.0) {
+                return Err(format!(
+                    "field `{field}.range`: {} is not a range ≥ 0",
+                    rb.range
+                ));
+            }
+            if !rb.bearing.is_finite() {
+                return Err(format!(
+                    "field `{field}.bearing`: {} is not finite",
+                    rb.bearing
+                ));
+            }
+            let (s, c) = rb.bearing.sin_cos();
+            Ok([rb.range, c, s])
+        };
+        let lidar_block = match (&m.lidar, &m.scan) {
+            (Some(_), Some(_)) => {
+                return Err("fields `lidar` and `scan`: give one of them".into());
+            }
+            (Some(rb), None) => checked("lidar".into(), rb)?,
+            (None, Some(scan)) => self.nearest_of(scan)?,
+            (None, None) => [self.lidar.range(), 0.0, 0.0],
+        };
+        let destination = checked("destination".into(), &m.destination)?;
+        let row = &mut self.obs[self.agent * w..(self.agent + 1) * w];
+        for (k, neighbour) in m.neighbours.iter().enumerate() {
+            let block = &mut row[layout.neighbour(k)];
+            match neighbour {
+                Some(rb) => {
+                    let [range, c, s] = checked(format!("neighbours[{k}]"), rb)?;
+                    block.copy_from_slice(&[range, c, s, 1.0]);
+                }
+                None => block.fill(0.0),
+            }
+        }
+        row[layout.destination()].copy_from_slice(&destination);
+        row[layout.lidar()].copy_from_slice(&lidar_block);
+        Ok(())
+    }
+
+    /// The lidar block of a whole scan: its shortest return within range (the lowest ray on
+    /// ties, as the simulator's), or nothing.
+    fn nearest_of(&self, scan: &[f32]) -> Result<[f32; 3], String> {
+        if scan.len() != self.lidar.rays() {
+            return Err(format!(
+                "field `scan`: {} ranges, the policy's lidar has {} rays",
+                scan.len(),
+                self.lidar.rays()
+            ));
+        }
+        let mut best: Option<(usize, f32)> = None;
+        for (ray, &d) in scan.iter().enumerate() {
+            if !(d.is_finite() && d >= 0.0) {
+                return Err(format!("field `scan[{ray}]`: {d} is not a range ≥ 0"));
+            }
+            if d < self.lidar.range() && best.is_none_or(|(_, b)| d < b) {
+                best = Some((ray, d));
+            }
+        }
+        Ok(match best {
+            Some((ray, d)) => {
+                let (s, c) = self.lidar.bearing(ray).sin_cos();
+                [d, c, s]
+            }
+            None => [self.lidar.range(), 0.0, 0.0],
+        })
+    }
+}
+
+/// Answers every line of `input` on `output` (one command line each), errors also on `errors`,
+/// until `input` ends.
+pub fn run_lines(
+    runtime: &mut VehicleRuntime,
+    input: impl BufRead,
+    mut output: impl Write,
+    mut errors: impl Write,
+) -> std::io::Result<()> {
+    for line in input.lines() {
+        let line = line?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let command = runtime.handle_line(&line).unwrap_or_else(|stop| {
+            let why = stop.error.as_deref().unwrap_or_default();
+            // A vehicle whose stderr is gone still gets its stop command.
+            let _ = writeln!(errors, "error: {why}");
+            stop
+        });
+        writeln!(output, "{}", serde_json::to_string(&command)?)?;
+        output.flush()?;
+    }
+    Ok(())
+}
+
+/// Answers every datagram arriving on `socket` with one command datagram to its sender, errors
+/// also on `errors`, forever.
+pub fn run_udp(
+    runtime: &mut VehicleRuntime,
+    socket: &UdpSocket,
+    mut errors: impl Write,
+) -> std::io::Result<()> {
+    let mut buffer = vec![0u8; 65_536];
+    loop {
+        let (n, from) = socket.recv_from(&mut buffer)?;
+        let command = match std::str::from_utf8(&buffer[..n]) {
+            Ok(text) => runtime.handle_line(text.trim()),
+            Err(e) => Err(runtime.stop_command(format!("the datagram is not UTF-8: {e}"))),
+        }
+        .unwrap_or_else(|stop| {
+            let _ = writeln!(
+                errors,
+                "error: {}",
+                stop.error.as_deref().unwrap_or_default()
+            );
+            stop
+        });
+        socket.send_to(serde_json::to_string(&command)?.as_bytes(), from)?;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sim::controller::ObservationBuffers;
+    use std::sync::Arc;
+
+    /// The runtime rebuilds the simulator's observation row from a message, with the lidar as
+    /// its shortest return or as the whole scan, for every agent over steps of an episode among
+    /// obstacles.
+    #[test]
+    fn a_message_becomes_the_simulators_observation_row() {
+        let config = SimConfig::default();
+        let params = Arc::new(sim::WorldParams::new(config.clone()).unwrap());
+        let mut runtimes: Vec<VehicleRuntime> = (0..4)
+            .map(|i| {
+                let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
+                VehicleRuntime::new(net, &config, i, None, Some(1)).unwrap()
+            })
+            .collect();
+        let mut world = World::new(Arc::clone(&params), 4, 12).unwrap();
+        let mut buffers = ObservationBuffers::for_world(&world);
+        let w = params.layout.width();
+        let mut random = crate::RandomController::new(3);
+        let mut actions = [0u32; 4];
+        let mut seen_returns = 0;
+        for _ in 0..60 {
+            buffers.observe(&mut world);
+            for (i, runtime) in runtimes.iter_mut().enumerate() {
+                let expected = &buffers.obs[i * w..(i + 1) * w];
+                let mut message = Message::observed(&world, &buffers.obs, i);
+                seen_returns += message.lidar.is_some() as usize;
+                for scan in [None, Some(world.scan(i))] {
+                    if scan.is_some() {
+                        message.lidar = None;
+                        message.scan = scan;
+                    }
+                    runtime.observe(&message).unwrap();
+                    let got = &runtime.obs[i * w..(i + 1) * w];
+                    for (k, (g, e)) in got.iter().zip(expected).enumerate() {
+                        assert!((g - e).abs() < 1e-5, "agent {i}, feature {k}: {g} vs {e}");
+                    }
+                }
+            }
+            sim::Controller::act(&mut random, &world, &buffers.obs, &mut actions).unwrap();
+            world.step(&actions, 0).unwrap();
+        }
+        assert!(seen_returns > 0, "the episode never came near anything");
+    }
+}

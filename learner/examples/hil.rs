@@ -1,0 +1,84 @@
+//! The hardware-in-the-loop stand-in as a program: the simulator plays the cars, one
+//! `relform drive` process per car, and the episode is compared with `relform eval`'s of the
+//! same checkpoint and seed.
+//!
+//! ```sh
+//! cargo build --release
+//! cargo run --release -p learner --example hil -- [CHECKPOINT] [CONFIG] [SEED]
+//! ```
+//!
+//! Defaults: the shipped 4-agent policy, its own scenario, seed 1000. Prints the `relform drive`
+//! episode's statistics and how far the two traces lie apart (docs/DEPLOY.md).
+
+use anyhow::{Context, bail};
+use std::path::PathBuf;
+use std::process::Command;
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let checkpoint = PathBuf::from(
+        args.next()
+            .unwrap_or_else(|| "models/mpe-4-square.safetensors".into()),
+    );
+    let config = args.next().map(PathBuf::from);
+    let seed: u64 = args.next().map_or(Ok(1000), |s| s.parse())?;
+    let relform = PathBuf::from("target/release/relform");
+    if !relform.exists() {
+        bail!(
+            "{} is missing: run `cargo build --release` first",
+            relform.display()
+        );
+    }
+    let dir = std::env::temp_dir().join(format!("relform-hil-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let (eval_trace, hil_trace) = (dir.join("eval.jsonl"), dir.join("hil.jsonl"));
+
+    let scenario = match &config {
+        Some(path) => sim::SimConfig::from_file(path)?,
+        None => {
+            learner::checkpoint::Checkpoint::load(&checkpoint)?
+                .config
+                .sim
+        }
+    };
+    let mut eval = Command::new(&relform);
+    eval.arg("eval")
+        .arg("--controller")
+        .arg(format!("policy:{}", checkpoint.display()))
+        .args([
+            "--episodes",
+            "1",
+            "--seed",
+            &seed.to_string(),
+            "--json",
+            "--trace",
+        ])
+        .arg(&eval_trace);
+    if let Some(path) = &config {
+        eval.arg("--config").arg(path);
+    }
+    let status = eval.status().context("running relform eval")?;
+    if !status.success() {
+        bail!("relform eval failed");
+    }
+    let stats = learner::drive::hardware_in_the_loop(
+        &relform,
+        &checkpoint,
+        scenario,
+        seed,
+        seed,
+        &hil_trace,
+    )?;
+    println!(
+        "relform drive × {}: {}",
+        stats.agents_at_end,
+        serde_json::to_string(&stats)?
+    );
+    let diff = learner::drive::compare_traces(&eval_trace, &hil_trace)?;
+    println!("traces apart: {}", serde_json::to_string(&diff)?);
+    std::fs::remove_dir_all(&dir).ok();
+    if diff.action_mismatches > 0 || diff.length_difference > 0 {
+        bail!("the deployed runtime did not drive as relform eval does");
+    }
+    Ok(())
+}

@@ -1,0 +1,187 @@
+//! `relform drive`, the one-vehicle runtime, end to end: the hardware-in-the-loop stand-in (one
+//! `relform drive` process per car, the simulator playing the cars) drives exactly as
+//! `relform eval` does; bad messages stop the car and name the field; UDP works like stdin.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+const RELFORM: &str = env!("CARGO_BIN_EXE_relform-under-test");
+
+fn repo(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("relform-test-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A message for the shipped 4-agent policy: three neighbour slots.
+fn message(neighbours: &str) -> String {
+    format!(
+        r#"{{"neighbours": {neighbours}, "destination": {{"range": 40.0, "bearing": 0.1}}, "lidar": {{"range": 1.2, "bearing": -0.5}}}}"#
+    )
+}
+
+#[test]
+fn the_deployed_runtime_drives_as_eval_does() {
+    let dir = scratch("hil");
+    // Level 2, so the lidar sees obstacles; 120 steps (12 s) keep the test short.
+    let scenario = dir.join("scenario.toml");
+    std::fs::write(
+        &scenario,
+        "agents = 4\n[scenario]\nlevel = 2\nepisode_length = 120\n",
+    )
+    .unwrap();
+    let model = repo("models/mpe-4-square.safetensors");
+    let seed = 31;
+    let eval_trace = dir.join("eval.jsonl");
+    let out = Command::new(RELFORM)
+        .arg("eval")
+        .arg("--controller")
+        .arg(format!("policy:{}", model.display()))
+        .arg("--config")
+        .arg(&scenario)
+        .args([
+            "--episodes",
+            "1",
+            "--seed",
+            &seed.to_string(),
+            "--json",
+            "--trace",
+        ])
+        .arg(&eval_trace)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let hil_trace = dir.join("hil.jsonl");
+    let config = sim::SimConfig::from_file(&scenario).unwrap();
+    let stats = learner::drive::hardware_in_the_loop(
+        Path::new(RELFORM),
+        &model,
+        config,
+        seed,
+        seed,
+        &hil_trace,
+    )
+    .unwrap();
+    assert_eq!(stats.length, 120);
+
+    let diff = learner::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
+    assert_eq!(diff.steps, 121, "{diff:?}");
+    assert_eq!(diff.length_difference, 0, "{diff:?}");
+    assert_eq!(diff.action_mismatches, 0, "{diff:?}");
+    assert!(diff.max_pose_difference < 1e-4, "{diff:?}");
+
+    // The comparison sees a difference: other sampling draws drive otherwise.
+    let config = sim::SimConfig::from_file(&scenario).unwrap();
+    learner::drive::hardware_in_the_loop(
+        Path::new(RELFORM),
+        &model,
+        config,
+        seed,
+        seed + 1,
+        &hil_trace,
+    )
+    .unwrap();
+    let other = learner::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
+    assert!(
+        other.action_mismatches > 0 && other.max_pose_difference > 1e-2,
+        "{other:?}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_bad_message_stops_the_car_names_the_field_and_the_runtime_reads_on() {
+    let mut child = Command::new(RELFORM)
+        .args(["drive", "--agent", "2", "--checkpoint"])
+        .arg(repo("models/mpe-4-square.safetensors"))
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut input = child.stdin.take().unwrap();
+    for line in [
+        message(r#"[{"range": 4.0, "bearing": 1.0}, null, null]"#),
+        "{not json".to_string(),
+        message("[null, null]"),
+        message(r#"[{"range": -1.0, "bearing": 0.0}, null, null]"#),
+        message("[null, null, null]"),
+    ] {
+        writeln!(input, "{line}").unwrap();
+    }
+    drop(input);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let commands: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(commands.len(), 5, "one command per message");
+    for k in [0, 4] {
+        assert_eq!(commands[k]["decided"], true, "{}", commands[k]);
+        assert!(commands[k]["error"].is_null());
+    }
+    for k in [1, 2, 3] {
+        // The stop row of the MPE action table.
+        assert_eq!(commands[k]["action"], 0, "{}", commands[k]);
+        assert_eq!(
+            (commands[k]["v"].as_f64(), commands[k]["steer"].as_f64()),
+            (Some(0.0), Some(0.0))
+        );
+    }
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("field `neighbours`: 2 entries"), "{err}");
+    assert!(err.contains("field `neighbours[0].range`: -1"), "{err}");
+    assert!(err.matches("error:").count() >= 3, "{err}");
+}
+
+#[test]
+fn the_runtime_answers_udp_datagrams_like_lines() {
+    let mut child = Command::new(RELFORM)
+        .args([
+            "drive",
+            "--agent",
+            "0",
+            "--udp",
+            "127.0.0.1:0",
+            "--checkpoint",
+        ])
+        .arg(repo("models/mpe-4-square.safetensors"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let address = loop {
+        let mut line = String::new();
+        assert!(stderr.read_line(&mut line).unwrap() > 0, "drive exited");
+        if let Some(rest) = line.trim().split("listening on ").nth(1) {
+            break rest.to_string();
+        }
+    };
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    socket
+        .set_read_timeout(Some(std::time::Duration::from_secs(20)))
+        .unwrap();
+    let mut buffer = [0u8; 4096];
+    for (msg, decided) in [
+        (message("[null, null, null]"), true),
+        (message("[]"), false),
+    ] {
+        socket.send_to(msg.as_bytes(), &address).unwrap();
+        let (n, _) = socket.recv_from(&mut buffer).unwrap();
+        let reply: serde_json::Value = serde_json::from_slice(&buffer[..n]).unwrap();
+        assert_eq!(reply["decided"], decided, "{reply}");
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
