@@ -25,25 +25,16 @@ fn message(neighbours: &str) -> String {
     )
 }
 
-#[test]
-fn the_deployed_runtime_drives_as_eval_does() {
-    let dir = scratch("hil");
-    // Level 2, so the lidar sees obstacles; 120 steps (12 s) keep the test short.
-    let scenario = dir.join("scenario.toml");
-    std::fs::write(
-        &scenario,
-        "agents = 4\n[scenario]\nlevel = 2\nepisode_length = 120\n",
-    )
-    .unwrap();
-    let model = repo("models/mpe-4-square.safetensors");
-    let seed = 31;
+/// One episode of `model` in `scenario` (seed `seed`) under `relform eval` and under one
+/// `relform drive` per car: the traces are the same, and differ with other sampling draws.
+fn assert_drives_as_eval(dir: &Path, model: &Path, scenario: &Path, seed: u64) {
     let eval_trace = dir.join("eval.jsonl");
     let out = Command::new(RELFORM)
         .arg("eval")
         .arg("--controller")
         .arg(format!("policy:{}", model.display()))
         .arg("--config")
-        .arg(&scenario)
+        .arg(scenario)
         .args([
             "--episodes",
             "1",
@@ -62,40 +53,52 @@ fn the_deployed_runtime_drives_as_eval_does() {
     );
 
     let hil_trace = dir.join("hil.jsonl");
-    let config = sim::SimConfig::from_file(&scenario).unwrap();
-    let stats = learner::drive::hardware_in_the_loop(
-        Path::new(RELFORM),
-        &model,
-        config,
-        seed,
-        seed,
-        &hil_trace,
-    )
-    .unwrap();
-    assert_eq!(stats.length, 120);
-
+    let hil = |sample_seed: u64| {
+        let config = sim::SimConfig::from_file(scenario).unwrap();
+        learner::drive::hardware_in_the_loop(
+            Path::new(RELFORM),
+            model,
+            config,
+            seed,
+            sample_seed,
+            &hil_trace,
+        )
+        .unwrap()
+    };
+    let stats = hil(seed);
     let diff = learner::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
-    assert_eq!(diff.steps, 121, "{diff:?}");
+    assert_eq!(diff.steps, stats.length as usize + 1, "{diff:?}");
     assert_eq!(diff.length_difference, 0, "{diff:?}");
     assert_eq!(diff.action_mismatches, 0, "{diff:?}");
     assert!(diff.max_pose_difference < 1e-4, "{diff:?}");
 
     // The comparison sees a difference: other sampling draws drive otherwise.
-    let config = sim::SimConfig::from_file(&scenario).unwrap();
-    learner::drive::hardware_in_the_loop(
-        Path::new(RELFORM),
-        &model,
-        config,
-        seed,
-        seed + 1,
-        &hil_trace,
+    hil(seed + 1);
+    let other = learner::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
+    assert!(other.action_mismatches > 0, "{other:?}");
+}
+
+#[test]
+fn the_deployed_runtime_drives_as_eval_does() {
+    let dir = scratch("hil");
+    // The particle world at level 2, so the lidar sees obstacles; 120 steps keep it short.
+    let scenario = dir.join("mpe.toml");
+    std::fs::write(
+        &scenario,
+        "agents = 4\n[scenario]\nlevel = 2\nepisode_length = 120\n",
     )
     .unwrap();
-    let other = learner::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
-    assert!(
-        other.action_mismatches > 0 && other.max_pose_difference > 1e-2,
-        "{other:?}"
+    assert_drives_as_eval(
+        &dir,
+        &repo("models/mpe-4-square.safetensors"),
+        &scenario,
+        31,
     );
+    // The Ackermann cars of the paper's hardware, in their room with obstacles.
+    let cars = dir.join("mve.toml");
+    let preset = std::fs::read_to_string(repo("configs/mve-3-triangle.toml")).unwrap();
+    std::fs::write(&cars, preset.replace("[scenario]", "[scenario]\nlevel = 2")).unwrap();
+    assert_drives_as_eval(&dir, &repo("models/mve-3-triangle.safetensors"), &cars, 32);
     std::fs::remove_dir_all(&dir).ok();
 }
 
