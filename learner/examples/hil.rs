@@ -10,9 +10,8 @@
 //! Defaults: the shipped 4-agent policy, its own scenario, seed 1000. Prints the `relform drive`
 //! episode's statistics and how far the two traces lie apart (docs/DEPLOY.md).
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use std::path::PathBuf;
-use std::process::Command;
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
@@ -41,26 +40,7 @@ fn main() -> anyhow::Result<()> {
                 .sim
         }
     };
-    let mut eval = Command::new(&relform);
-    eval.arg("eval")
-        .arg("--controller")
-        .arg(format!("policy:{}", checkpoint.display()))
-        .args([
-            "--episodes",
-            "1",
-            "--seed",
-            &seed.to_string(),
-            "--json",
-            "--trace",
-        ])
-        .arg(&eval_trace);
-    if let Some(path) = &config {
-        eval.arg("--config").arg(path);
-    }
-    let status = eval.status().context("running relform eval")?;
-    if !status.success() {
-        bail!("relform eval failed");
-    }
+    learner::drive::eval_trace(&relform, &checkpoint, config.as_deref(), seed, &eval_trace)?;
     let stats = learner::drive::hardware_in_the_loop(
         &relform,
         &checkpoint,

@@ -147,6 +147,43 @@ pub fn hardware_in_the_loop(
     Ok(stats)
 }
 
+/// Runs `relform eval` (the binary `relform`) on one episode of `checkpoint` — in `scenario`,
+/// else the checkpoint's own — with `seed`, writing its trace to `trace`: what
+/// [`hardware_in_the_loop`] is compared with.
+pub fn eval_trace(
+    relform: &Path,
+    checkpoint: &Path,
+    scenario: Option<&Path>,
+    seed: u64,
+    trace: &Path,
+) -> anyhow::Result<()> {
+    let mut eval = Command::new(relform);
+    eval.arg("eval")
+        .arg("--controller")
+        .arg(format!("policy:{}", checkpoint.display()))
+        .args([
+            "--episodes",
+            "1",
+            "--seed",
+            &seed.to_string(),
+            "--json",
+            "--trace",
+        ])
+        .arg(trace)
+        .stdout(Stdio::null());
+    if let Some(path) = scenario {
+        eval.arg("--config").arg(path);
+    }
+    let out = eval.output().context("running relform eval")?;
+    if !out.status.success() {
+        bail!(
+            "relform eval failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    Ok(())
+}
+
 /// How far two traces of the same episode lie apart.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TraceDifference {

@@ -29,28 +29,8 @@ fn message(neighbours: &str) -> String {
 /// `relform drive` per car: the traces are the same, and differ with other sampling draws.
 fn assert_drives_as_eval(dir: &Path, model: &Path, scenario: &Path, seed: u64) {
     let eval_trace = dir.join("eval.jsonl");
-    let out = Command::new(RELFORM)
-        .arg("eval")
-        .arg("--controller")
-        .arg(format!("policy:{}", model.display()))
-        .arg("--config")
-        .arg(scenario)
-        .args([
-            "--episodes",
-            "1",
-            "--seed",
-            &seed.to_string(),
-            "--json",
-            "--trace",
-        ])
-        .arg(&eval_trace)
-        .output()
+    learner::drive::eval_trace(Path::new(RELFORM), model, Some(scenario), seed, &eval_trace)
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
 
     let hil_trace = dir.join("hil.jsonl");
     let hil = |sample_seed: u64| {
