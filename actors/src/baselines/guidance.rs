@@ -62,18 +62,9 @@ impl Default for Thresholds {
     }
 }
 
-/// Which behaviour an agent follows this step.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Behaviour {
-    Avoid,
-    Form,
-    Navigate,
-}
-
 /// One agent's reference for the coming steps.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Reference {
-    pub behaviour: Behaviour,
     /// Where the agent's centre should be after 1, 2, … decision steps.
     pub points: Vec<[f32; 2]>,
     /// Gap to the nearest obstacle or other agent, m (∞ when there is none).
@@ -134,23 +125,20 @@ impl Guidance {
         let speed = th.cruise * params.kinematics.v_max;
         for (k, &i) in agents.iter().enumerate() {
             let slot = [fit.slots[k][0] as f32, fit.slots[k][1] as f32];
-            let behaviour = if self.formed {
-                Behaviour::Navigate
-            } else {
-                Behaviour::Form
-            };
+            // Form: the slot, held; navigate: the slot moving toward the destination.
             let mut points: Vec<[f32; 2]> = (1..=horizon)
-                .map(|step| match behaviour {
-                    Behaviour::Navigate => {
-                        let s = step as f32 * dt * speed;
-                        [slot[0] + s * heading[0], slot[1] + s * heading[1]]
-                    }
-                    _ => slot,
+                .map(|step| {
+                    let s = if self.formed {
+                        step as f32 * dt * speed
+                    } else {
+                        0.0
+                    };
+                    [slot[0] + s * heading[0], slot[1] + s * heading[1]]
                 })
                 .collect();
             let hazard = nearest_hazard(world, i, th.clearance);
             let hazard_gap = hazard.map_or(f32::INFINITY, |h| h.gap);
-            let mut behaviour = behaviour;
+            // Avoid: the streamline from the agent, toward where it was going.
             if let Some(h) = hazard.filter(|h| h.gap < th.avoid_gap) {
                 let me = world.centre(i);
                 let aim = points.last().copied().unwrap_or(goal);
@@ -164,13 +152,8 @@ impl Guidance {
                     x = [x[0] + dt * speed * d[0], x[1] + dt * speed * d[1]];
                     *p = x;
                 }
-                behaviour = Behaviour::Avoid;
             }
-            plans[i] = Some(Reference {
-                behaviour,
-                points,
-                hazard_gap,
-            });
+            plans[i] = Some(Reference { points, hazard_gap });
         }
         plans
     }
