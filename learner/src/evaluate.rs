@@ -127,21 +127,25 @@ struct Prepared {
     pub controller: Box<dyn Controller>,
 }
 
+/// Each controller's checkpoint, loaded once (`None` for the baselines).
+fn load_checkpoints(specs: &[ControllerSpec]) -> anyhow::Result<Vec<Option<Checkpoint>>> {
+    specs
+        .iter()
+        .map(|spec| spec.checkpoint().map(Checkpoint::load).transpose())
+        .collect()
+}
+
 /// The scenario every controller of a run shares: `config`'s, else the first checkpoint's, else
 /// the defaults; then `agents` and `level`.
 fn shared_scenario(
-    specs: &[ControllerSpec],
+    checkpoints: &[Option<Checkpoint>],
     config: Option<&Path>,
     agents: Option<usize>,
     level: Option<usize>,
 ) -> anyhow::Result<SimConfig> {
-    let mut sim = match (config, specs.iter().find_map(ControllerSpec::checkpoint)) {
+    let mut sim = match (config, checkpoints.iter().flatten().next()) {
         (Some(path), _) => load_config(Some(path), None)?,
-        (None, Some(checkpoint)) => {
-            let mut sim = Checkpoint::load(checkpoint)?.config.sim;
-            sim.scenario.task = Task::Formation;
-            sim
-        }
+        (None, Some(checkpoint)) => checkpoint.config.sim.clone(),
         (None, None) => SimConfig::default(),
     };
     if let Some(n) = agents {
@@ -157,21 +161,23 @@ fn shared_scenario(
     Ok(sim)
 }
 
-/// Builds `spec`'s controller and world in `scenario`. A checkpoint must have been trained for
-/// the controller's task, on observations of the scenario's layout.
+/// Builds `spec`'s controller (from `checkpoint`, loaded by [`load_checkpoints`]) and world in
+/// `scenario`. A checkpoint must have been trained for the controller's task, on observations
+/// of the scenario's layout.
 fn prepare(
     spec: &ControllerSpec,
+    checkpoint: Option<Checkpoint>,
     scenario: &SimConfig,
     seed: u64,
     greedy: bool,
 ) -> anyhow::Result<Prepared> {
     let mut sim = scenario.clone();
     sim.scenario.task = spec.task();
-    let controller: Box<dyn Controller> = match spec {
-        ControllerSpec::Mpc => Box::new(MpcController::default()),
-        ControllerSpec::Fuzzy => Box::new(FuzzyController::with_defaults(sim.vehicle.dt)),
-        ControllerSpec::Policy(path) | ControllerSpec::LeaderFollower(path) => {
-            let ckpt = Checkpoint::load(path)?;
+    let controller: Box<dyn Controller> = match (spec, checkpoint) {
+        (ControllerSpec::Mpc, _) => Box::new(MpcController::default()),
+        (ControllerSpec::Fuzzy, _) => Box::new(FuzzyController::with_defaults(sim.vehicle.dt)),
+        (_, None) => bail!("controller `{spec}` needs its checkpoint loaded"),
+        (_, Some(ckpt)) => {
             let trained = &ckpt.config.sim;
             if trained.scenario.task != spec.task() {
                 bail!(
@@ -356,11 +362,18 @@ fn specs(controllers: &[ControllerSpec], checkpoint: &Path) -> Vec<ControllerSpe
 
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let specs = specs(&args.controller, &args.checkpoint);
-    let scenario = shared_scenario(&specs, args.config.as_deref(), args.agents, args.level)?;
+    let checkpoints = load_checkpoints(&specs)?;
+    let scenario = shared_scenario(
+        &checkpoints,
+        args.config.as_deref(),
+        args.agents,
+        args.level,
+    )?;
     // Every controller is checked before any episode runs.
     let mut prepared: Vec<Prepared> = specs
         .iter()
-        .map(|spec| prepare(spec, &scenario, args.seed, args.greedy))
+        .zip(checkpoints)
+        .map(|(spec, ckpt)| prepare(spec, ckpt, &scenario, args.seed, args.greedy))
         .collect::<anyhow::Result<_>>()?;
     let mut trace = match (&args.trace, prepared.len()) {
         (None, _) => None,
@@ -528,9 +541,15 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
         .controller
         .clone()
         .unwrap_or_else(|| ControllerSpec::Policy(args.checkpoint.clone()));
-    let specs = [spec];
-    let scenario = shared_scenario(&specs, args.config.as_deref(), None, args.level)?;
-    let mut prepared = prepare(&specs[0], &scenario, args.seed, args.greedy)?;
+    let mut checkpoints = load_checkpoints(std::slice::from_ref(&spec))?;
+    let scenario = shared_scenario(&checkpoints, args.config.as_deref(), None, args.level)?;
+    let mut prepared = prepare(
+        &spec,
+        checkpoints.pop().flatten(),
+        &scenario,
+        args.seed,
+        args.greedy,
+    )?;
     let world = &mut prepared.world;
     world.reset(args.seed);
     let (every, frame_ms) = gif_timing(world, args.render_every);
