@@ -504,11 +504,11 @@ impl World {
         self.update_formation_error();
         let r_form = -(self.formation_error / self.formation_scale) as f32;
         let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
-        let leader_next = self
-            .leader
-            .as_ref()
-            .map(|l| l.at(self.t + 1, cfg.vehicle.dt, cfg.scenario.leader_speed));
-        let team_scale = p.ideal(n).map_or(1.0, |q| q.scale() as f32);
+        // Leader-follower: where the leader will be, and G(q) of the whole team.
+        let follow = self.leader.as_ref().map(|l| {
+            let at = l.at(self.t + 1, cfg.vehicle.dt, cfg.scenario.leader_speed);
+            (at, p.ideal(n).map_or(1.0, |q| q.scale() as f32))
+        });
         for i in 0..n {
             if !self.active[i] {
                 self.rewards[i] = RewardParts::default();
@@ -518,8 +518,8 @@ impl World {
             let navi = self.distance_to_destination[i] - d;
             self.distance_to_destination[i] = d;
             let avoid = -(self.collisions[i] as f32);
-            let total = match (self.leader.as_mut(), leader_next) {
-                (Some(leader), Some(at)) => {
+            let total = match (self.leader.as_mut(), follow) {
+                (Some(leader), Some((at, team_scale))) => {
                     let target = leader.target(i, at);
                     let c = self.centres[i];
                     let d_target = length(target[0] - c[0], target[1] - c[1]);
