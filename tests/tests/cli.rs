@@ -2,28 +2,10 @@
 //!
 //! One `mod` per subcommand; each test runs the real binary in its own temporary directory.
 
+mod common;
+
+use common::{relform, repo, scratch, stdout_of};
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn relform() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_relform-under-test"))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relform-test-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// What a successful command printed (its stderr on failure).
-fn stdout_of(out: &std::process::Output) -> String {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
 
 /// The JSON objects a successful command printed, one per line.
 fn json_lines(out: &std::process::Output) -> Vec<serde_json::Value> {
@@ -31,10 +13,6 @@ fn json_lines(out: &std::process::Output) -> Vec<serde_json::Value> {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
-}
-
-fn repo(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
 }
 
 mod sim {

@@ -2,21 +2,12 @@
 //! `relform drive` process per car, the simulator playing the cars) drives exactly as
 //! `relform eval` does; bad messages stop the car and name the field; UDP works like stdin.
 
+mod common;
+
+use common::{RELFORM, relform, repo, scratch};
 use std::io::{BufRead, BufReader, Write};
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-
-const RELFORM: &str = env!("CARGO_BIN_EXE_relform-under-test");
-
-fn repo(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relform-test-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use std::path::Path;
+use std::process::Stdio;
 
 /// A message for the shipped 4-agent policy: three neighbour slots.
 fn message(neighbours: &str) -> String {
@@ -84,7 +75,7 @@ fn the_deployed_runtime_drives_as_eval_does() {
 
 #[test]
 fn a_bad_message_stops_the_car_names_the_field_and_the_runtime_reads_on() {
-    let mut child = Command::new(RELFORM)
+    let mut child = relform()
         .args(["drive", "--agent", "2", "--checkpoint"])
         .arg(repo("models/mpe-4-square.safetensors"))
         .stdin(Stdio::piped())
@@ -130,7 +121,7 @@ fn a_bad_message_stops_the_car_names_the_field_and_the_runtime_reads_on() {
 
 #[test]
 fn the_runtime_answers_udp_datagrams_like_lines() {
-    let mut child = Command::new(RELFORM)
+    let mut child = relform()
         .args([
             "drive",
             "--agent",

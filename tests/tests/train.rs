@@ -1,20 +1,12 @@
 //! `relform train`, `eval`, `render` and `plot` end to end: a seeded run that must learn, a run
 //! killed with SIGKILL and resumed, and the errors a user can provoke.
 
+mod common;
+
+use common::{relform, scratch, stdout_of};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn relform() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_relform-under-test"))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("relform-train-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// A small scenario: 3 agents in a triangle of side 2 m, 8 lidar rays, 100-step episodes.
 const TINY_SCENARIO: &str = r#"
@@ -66,15 +58,6 @@ fn metrics(run: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-fn ok(out: &std::process::Output) -> String {
-    assert!(
-        out.status.success(),
-        "stderr:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
     let v: Vec<f64> = xs.collect();
     v.iter().sum::<f64>() / v.len() as f64
@@ -86,20 +69,22 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
     let dir = scratch("smoke");
     let (scenario, training) = write_configs(&dir);
     let run = dir.join("run");
-    ok(&relform()
-        .args([
-            "train",
-            "--no-progress",
-            "--seed",
-            "1",
-            "--total-env-steps",
-            "240k",
-            "--curriculum",
-            "0:1M",
-        ])
-        .args(run_files(&scenario, &training, &run))
-        .output()
-        .unwrap());
+    stdout_of(
+        &relform()
+            .args([
+                "train",
+                "--no-progress",
+                "--seed",
+                "1",
+                "--total-env-steps",
+                "240k",
+                "--curriculum",
+                "0:1M",
+            ])
+            .args(run_files(&scenario, &training, &run))
+            .output()
+            .unwrap(),
+    );
 
     let lines = metrics(&run);
     assert_eq!(lines.len(), 300, "240 k env steps of 800 per iteration");
@@ -116,19 +101,21 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
         "E/G fell from {first:.3} only to {last:.3}"
     );
 
-    let out = ok(&relform()
-        .args([
-            "eval",
-            "--episodes",
-            "4",
-            "--seed",
-            "7",
-            "--json",
-            "--checkpoint",
-        ])
-        .arg(&run)
-        .output()
-        .unwrap());
+    let out = stdout_of(
+        &relform()
+            .args([
+                "eval",
+                "--episodes",
+                "4",
+                "--seed",
+                "7",
+                "--json",
+                "--checkpoint",
+            ])
+            .arg(&run)
+            .output()
+            .unwrap(),
+    );
     let summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(summary["episodes"], 4);
     for key in [
@@ -143,16 +130,18 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
     assert!(summary["mean_formation_error_normalized"].as_f64().unwrap() < first);
 
     let gif = dir.join("episode.gif");
-    ok(&relform()
-        .args(["render", "--checkpoint"])
-        .arg(&run)
-        .arg("--output")
-        .arg(&gif)
-        .output()
-        .unwrap());
+    stdout_of(
+        &relform()
+            .args(["render", "--checkpoint"])
+            .arg(&run)
+            .arg("--output")
+            .arg(&gif)
+            .output()
+            .unwrap(),
+    );
     assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
 
-    let out = ok(&relform().arg("plot").arg(&run).output().unwrap());
+    let out = stdout_of(&relform().arg("plot").arg(&run).output().unwrap());
     assert_eq!(out.lines().count(), 5, "{out}");
     for png in out.lines() {
         assert!(std::fs::read(png).unwrap().starts_with(b"\x89PNG"), "{png}");
@@ -243,12 +232,14 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
     }));
 
     let budget = before.state.env_steps + 3 * 800;
-    ok(&relform()
-        .args(["train", "--no-progress", "--resume"])
-        .arg(&run)
-        .args(["--total-env-steps", &budget.to_string()])
-        .output()
-        .unwrap());
+    stdout_of(
+        &relform()
+            .args(["train", "--no-progress", "--resume"])
+            .arg(&run)
+            .args(["--total-env-steps", &budget.to_string()])
+            .output()
+            .unwrap(),
+    );
     let after = learner::checkpoint::Checkpoint::load(&checkpoint).unwrap();
     assert_eq!(after.state.iteration, done + 3);
     assert_eq!(after.state.env_steps, budget);
@@ -393,19 +384,21 @@ fn async_actors_keep_the_policy_lag_at_most_one() {
     let dir = scratch("async");
     let (scenario, training) = write_configs(&dir);
     let run = dir.join("run");
-    ok(&relform()
-        .args([
-            "train",
-            "--no-progress",
-            "--async",
-            "--actors",
-            "2",
-            "--total-env-steps",
-            "16k",
-        ])
-        .args(run_files(&scenario, &training, &run))
-        .output()
-        .unwrap());
+    stdout_of(
+        &relform()
+            .args([
+                "train",
+                "--no-progress",
+                "--async",
+                "--actors",
+                "2",
+                "--total-env-steps",
+                "16k",
+            ])
+            .args(run_files(&scenario, &training, &run))
+            .output()
+            .unwrap(),
+    );
     let lines = metrics(&run);
     // Two actors of 800 env steps a chunk: 1600 an iteration.
     assert_eq!(lines.len(), 10);
