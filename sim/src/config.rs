@@ -616,11 +616,13 @@ impl SimConfig {
             )?;
         }
         probability("disconnection.random_rate", d.random_rate)?;
+        // The floor only matters to random disconnections (a 2-agent team without them keeps
+        // the default floor of 3).
         check(
-            (1..=c.agents).contains(&d.min_agents),
+            d.random_rate == 0.0 || (1..=c.agents).contains(&d.min_agents),
             "disconnection.min_agents",
             d.min_agents,
-            format!("must be in 1..={}", c.agents),
+            format!("must be in 1..={} with random disconnections", c.agents),
         )?;
 
         let n = &c.sensing;

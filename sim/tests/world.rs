@@ -604,6 +604,17 @@ mod config_errors {
     }
 
     #[test]
+    fn the_disconnection_floor_binds_only_random_disconnections() {
+        // Two agents keep the default floor of 3 until agents leave at random.
+        assert!(SimConfig::from_toml_str("agents = 2\n", "two").is_ok());
+        let e = error_of("agents = 2\n[disconnection]\nrandom_rate = 0.01\n");
+        assert!(
+            e.contains("disconnection.min_agents") && e.contains("1..=2"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn a_level_beyond_the_curriculum_is_refused() {
         let e = error_of("[scenario]\nlevel = 7\n");
         assert!(e.contains("scenario.level") && e.contains('7'), "{e}");
