@@ -15,6 +15,9 @@ pub enum Error {
     /// A weights message that cannot be used.
     #[error("weights: {0}")]
     BadWeights(String),
+    /// Distillation teachers that cannot label this actor's episodes.
+    #[error("distillation: {0}")]
+    Distillation(String),
     /// The learner went away (its process ended, or it stopped consuming for too long).
     #[error("the learner is gone: {0}")]
     LearnerGone(String),

@@ -7,6 +7,15 @@
 //! that ends a chunk and starts the next (o_T of chunk k is o_0 of chunk k + 1), both a
 //! 1/(T + 1) fraction of the chunk or less. The same code runs in-process for tests, so a chunk
 //! that crossed shared memory can be compared with one made here.
+//!
+//! **Distillation** (paper §III-B; [`DistillSettings`]): the collector also runs trained
+//! teachers, one per team size n, each with its own GRU state, and writes into the chunk's
+//! `teacher_probs` section, for every row, the action probabilities of the teacher whose n is the
+//! number of agents present in that row's environment at that step — softmax(logits / τ) with
+//! the teacher temperature τ. Either that teacher drives (the paper: each teacher in its own
+//! n-agent scenario) or the student does and the teachers only label (student-sampled
+//! distillation, with disconnections inside episodes). The student runs in both modes, so the
+//! chunk stores its GRU state at the chunk start; its critic plays no part (values are 0).
 
 use candle_core::Tensor;
 use rand::SeedableRng;
@@ -17,7 +26,7 @@ use std::sync::Arc;
 
 use sim::{EpisodeStats, SimConfig, StepBuffers, VecEnv, WorldParams};
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::policy::{ActorCritic, HIDDEN, ValueScale, log_softmax, sample_actions, zero_state};
 
 /// What one actor collects.
@@ -36,6 +45,54 @@ pub struct CollectorSettings {
     pub sim_threads: usize,
     /// Separated per-agent policies instead of one shared.
     pub per_agent_policies: bool,
+    /// Collect for distillation instead of MAPPO (module docs).
+    pub distill: Option<DistillSettings>,
+}
+
+/// What a distillation actor runs besides the student.
+#[derive(Debug, Clone)]
+pub struct DistillSettings {
+    /// Every teacher of the run, each for another team size.
+    pub teachers: Vec<TeacherPolicy>,
+    /// Who chooses the actions.
+    pub behaviour: Behaviour,
+    /// Teacher temperature τ of the labels softmax(logits / τ). (1: the teacher's own policy.)
+    pub temperature: f32,
+}
+
+/// A trained policy for one team size, in the student's observation layout.
+#[derive(Debug, Clone)]
+pub struct TeacherPolicy {
+    /// Its team size n.
+    pub agents: usize,
+    /// The scenario it was trained in (its network's input scales come from there).
+    pub config: SimConfig,
+    pub per_agent_policies: bool,
+    /// Its parameters, flat in `ParamSet` order.
+    pub params: Vec<f32>,
+}
+
+/// Who drives a distillation rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Behaviour {
+    /// The teacher of the environment's team size samples the actions.
+    Teacher,
+    /// The student samples them; the teachers only label.
+    Student,
+}
+
+/// A teacher at work: its network and its GRU state over the collector's rows.
+struct Teacher {
+    agents: usize,
+    net: ActorCritic,
+    h: Tensor,
+}
+
+/// The collector's distillation state.
+struct Distiller {
+    teachers: Vec<Teacher>,
+    behaviour: Behaviour,
+    temperature: f64,
 }
 
 /// A policy's rollouts over one `VecEnv`, chunk after chunk.
@@ -53,6 +110,7 @@ pub struct Collector {
     /// o_T of the last chunk, which is o_0 of the next: (obs, shared_obs, active).
     carry: Option<(Vec<f32>, Vec<f32>, Vec<u8>)>,
     pending_episodes: VecDeque<EpisodeStats>,
+    distiller: Option<Distiller>,
 }
 
 impl Collector {
@@ -72,6 +130,11 @@ impl Collector {
             ActorCritic::for_scenario(env.params(), settings.per_agent_policies, policy_seed)?;
         let shape = policy.shape;
         let rows = settings.envs * layout.slots();
+        let distiller = settings
+            .distill
+            .as_ref()
+            .map(|d| Distiller::new(d, &settings.config, &policy, rows))
+            .transpose()?;
         let dims = ChunkDims {
             steps: settings.steps as u32,
             envs: settings.envs as u32,
@@ -81,7 +144,11 @@ impl Collector {
             actions: shape.actions as u32,
             hidden: HIDDEN as u32,
             max_episodes: settings.max_episodes as u32,
-            flags: 0,
+            flags: if distiller.is_some() {
+                shm_schema::rollout_chunk::flags::TEACHER_PROBS
+            } else {
+                0
+            },
         };
         Ok(Collector {
             actor_h: zero_state(rows, &policy.device)?,
@@ -95,6 +162,7 @@ impl Collector {
             starts: vec![true; rows],
             carry: None,
             pending_episodes: VecDeque::new(),
+            distiller,
         })
     }
 
@@ -160,7 +228,14 @@ impl Collector {
         for t in 0..t_max {
             let obs_t = &chunk.obs[t * rows * w..(t + 1) * rows * w];
             let shared_t = &chunk.shared_obs[t * rows * sw..(t + 1) * rows * sw];
-            let (log_probs, value) = self.policy_step(obs_t, shared_t, rows)?;
+            let (log_probs, value) = if self.distiller.is_some() {
+                let active_t = &chunk.active[t * rows..(t + 1) * rows];
+                let width = d.actions as usize;
+                let labels = &mut chunk.teacher_probs[t * rows * width..(t + 1) * rows * width];
+                self.distill_step(obs_t, active_t, rows, labels)?
+            } else {
+                self.policy_step(obs_t, shared_t, rows)?
+            };
             sample_actions(
                 &log_probs,
                 d.actions as usize,
@@ -191,17 +266,13 @@ impl Collector {
         }
 
         // Bootstrap value of o_T; the critic's state is not advanced by it (o_T is o_0 next time).
-        let obs_last = &chunk.shared_obs[t_max * rows * sw..];
-        let mask = self.policy.masks(&self.starts)?;
-        let (v, _) = self.policy.critic_sequence(
-            &self.policy.batch(obs_last, rows)?,
-            &self.critic_h,
-            &mask,
-            1,
-        )?;
+        // Distillation has no values.
         let bootstrap = &mut chunk.values[t_max * rows..];
-        bootstrap.copy_from_slice(&v.flatten_all()?.to_vec1::<f32>()?);
-        self.value_scale.apply(bootstrap);
+        if self.distiller.is_some() {
+            bootstrap.fill(0.0);
+        } else {
+            self.bootstrap(&chunk.shared_obs[t_max * rows * sw..], rows, bootstrap)?;
+        }
 
         self.carry = Some((
             chunk.obs[t_max * rows * w..].to_vec(),
@@ -251,10 +322,126 @@ impl Collector {
         Ok((log_probs, values))
     }
 
+    /// The critic's values of `shared_obs` into `out`, without advancing its state.
+    fn bootstrap(&self, shared_obs: &[f32], rows: usize, out: &mut [f32]) -> Result<()> {
+        let mask = self.policy.masks(&self.starts)?;
+        let (v, _) = self.policy.critic_sequence(
+            &self.policy.batch(shared_obs, rows)?,
+            &self.critic_h,
+            &mask,
+            1,
+        )?;
+        out.copy_from_slice(&v.flatten_all()?.to_vec1::<f32>()?);
+        self.value_scale.apply(out);
+        Ok(())
+    }
+
+    /// One distillation step over all rows (module docs): writes the labels, returns the
+    /// behaviour's log-probabilities and zero values; advances the student's and every
+    /// teacher's GRU state.
+    fn distill_step(
+        &mut self,
+        obs: &[f32],
+        active: &[u8],
+        rows: usize,
+        labels: &mut [f32],
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let distiller = self.distiller.as_mut().expect("a distillation collector");
+        let mask = self.policy.masks(&self.starts)?;
+        let x = self.policy.batch(obs, rows)?;
+        let (logits, actor_h) = self.policy.actor_sequence(&x, &self.actor_h, &mask, 1)?;
+        self.actor_h = actor_h.detach();
+        self.starts.fill(false);
+        let student = log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?;
+
+        let actions = self.dims.actions as usize;
+        let slots = self.dims.slots as usize;
+        let mut own = Vec::with_capacity(distiller.teachers.len());
+        let mut tempered = Vec::with_capacity(distiller.teachers.len());
+        for teacher in &mut distiller.teachers {
+            let (logits, h) = teacher.net.actor_sequence(&x, &teacher.h, &mask, 1)?;
+            teacher.h = h.detach();
+            own.push(log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?);
+            let scaled = (logits / distiller.temperature)?;
+            tempered.push(
+                log_softmax(&scaled)?
+                    .exp()?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            );
+        }
+        let mut behaviour = student;
+        for (env, present) in active.chunks_exact(slots).enumerate() {
+            let n = present.iter().filter(|&&a| a != 0).count();
+            let Some(k) = distiller.teachers.iter().position(|t| t.agents == n) else {
+                return Err(Error::Distillation(format!(
+                    "environment {env} has {n} agents present and no teacher is for {n} agents"
+                )));
+            };
+            let span = env * slots * actions..(env + 1) * slots * actions;
+            labels[span.clone()].copy_from_slice(&tempered[k][span.clone()]);
+            if distiller.behaviour == Behaviour::Teacher {
+                behaviour[span.clone()].copy_from_slice(&own[k][span]);
+            }
+        }
+        Ok((behaviour, vec![0.0; rows]))
+    }
+
     /// The GRU state as the learner must replay it: zero where an episode starts.
     fn masked_state(&self, h: &Tensor) -> Result<Vec<f32>> {
         let mask = self.policy.masks(&self.starts)?;
         Ok(h.broadcast_mul(&mask)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+}
+
+impl Distiller {
+    /// The teachers that can label `scenario`'s episodes: the one for its team size, and the
+    /// smaller ones if agents can disconnect. Each must share the student's layout.
+    fn new(
+        settings: &DistillSettings,
+        scenario: &SimConfig,
+        student: &ActorCritic,
+        rows: usize,
+    ) -> Result<Self> {
+        let d = &scenario.disconnection;
+        let can_shrink = !d.schedule.is_empty() || d.random_rate > 0.0;
+        let mut teachers = Vec::new();
+        for t in &settings.teachers {
+            if t.agents > scenario.agents || (t.agents < scenario.agents && !can_shrink) {
+                continue;
+            }
+            let params = WorldParams::new(t.config.clone())?;
+            let net = ActorCritic::for_scenario(&params, t.per_agent_policies, 0)?;
+            if net.shape != student.shape || params.layout.slots() != scenario.slots() {
+                return Err(Error::Distillation(format!(
+                    "the teacher for {} agents has {} slots, observations of {} floats and {} actions; the student {} slots, {} floats and {} actions",
+                    t.agents,
+                    params.layout.slots(),
+                    net.shape.obs_width,
+                    net.shape.actions,
+                    scenario.slots(),
+                    student.shape.obs_width,
+                    student.shape.actions
+                )));
+            }
+            net.params.read_flat(&t.params)?;
+            teachers.push(Teacher {
+                agents: t.agents,
+                net,
+                h: zero_state(rows, &student.device)?,
+            });
+        }
+        if !teachers.iter().any(|t| t.agents == scenario.agents) {
+            return Err(Error::Distillation(format!(
+                "no teacher is for the scenario's {} agents",
+                scenario.agents
+            )));
+        }
+        Ok(Distiller {
+            teachers,
+            behaviour: settings.behaviour,
+            temperature: settings.temperature as f64,
+        })
     }
 }
 
@@ -293,6 +480,7 @@ mod tests {
             seed: 1,
             sim_threads: 1,
             per_agent_policies: false,
+            distill: None,
         };
         let mut sut = Collector::new(&settings, 1).unwrap();
         let dims = sut.dims();

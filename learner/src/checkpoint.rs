@@ -296,6 +296,18 @@ pub fn export(from: &Path, to: &Path) -> anyhow::Result<()> {
     save(to, &ckpt.network()?, None, &ckpt.state)
 }
 
+/// What a policy's network shape depends on in a scenario, for errors about a mismatch:
+/// "4 agents, 4 observation slots of 21 floats, 7 actions".
+pub fn layout_description(config: &sim::SimConfig) -> String {
+    format!(
+        "{} agents, {} observation slots of {} floats, {} actions",
+        config.agents,
+        config.slots(),
+        sim::ObsLayout::new(config.slots()).width(),
+        config.vehicle.actions.len()
+    )
+}
+
 /// A freshly initialized network for a scenario.
 pub fn network_for(
     config: &sim::SimConfig,

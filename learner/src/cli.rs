@@ -4,8 +4,8 @@ use clap::{Args, Parser, Subcommand};
 use std::ffi::OsString;
 use std::path::PathBuf;
 
-use crate::evaluate::ControllerSpec;
-use crate::{bench, drive, evaluate, plot, simulate, train};
+use crate::evaluate::{ControllerSpec, Experiment};
+use crate::{bench, distill, drive, evaluate, plot, simulate, train};
 
 pub use actor_args::{ActorArgs, ActorLaunch};
 
@@ -22,6 +22,9 @@ enum Command {
     /// Train a formation policy with MAPPO (defaults: 4 agents in a square, MPE kinematics,
     /// adaptive curriculum from level 0).
     Train(TrainArgs),
+    /// Distill one student policy for several team sizes from teachers trained for each
+    /// (formation adaptation after disconnections, paper §III-B).
+    Distill(DistillArgs),
     /// Run seeded episodes under a trained policy or a baseline and print their metrics.
     Eval(EvalArgs),
     /// Write a GIF of one episode driven by a trained policy or a baseline.
@@ -137,6 +140,63 @@ fn parse_steps(text: &str) -> Result<u64, String> {
     crate::curriculum::parse_steps(text)
 }
 
+/// Options of `relform distill`.
+#[derive(Args, Debug, Clone)]
+pub struct DistillArgs {
+    /// A teacher: a run directory or checkpoint, once per team size (e.g. `--teacher
+    /// runs/teachers/3 --teacher runs/teachers/4 --teacher runs/teachers/5`).
+    #[arg(long, required = true)]
+    pub teacher: Vec<PathBuf>,
+    /// The student's scenario (default: the largest teacher's).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where the run writes config.toml, distill.jsonl and the student's checkpoint.
+    #[arg(long, default_value = "runs/distill")]
+    pub run_dir: PathBuf,
+    /// The student drives the rollouts, agents disconnect at random inside episodes, and the
+    /// teacher of the team size present labels every step (beyond the paper).
+    #[arg(long)]
+    pub student_sampled: bool,
+    /// With --student-sampled: the probability per step that an agent disconnects (down to the
+    /// smallest teacher's team size).
+    #[arg(long, default_value_t = 0.004)]
+    pub disconnect_rate: f32,
+    /// Teacher temperature τ: the labels are softmax(logits / τ).
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f32,
+    /// Stop after this many finished episodes (the paper's 5000).
+    #[arg(long, default_value_t = 5000)]
+    pub episodes: u64,
+    /// Stop when the KL's mean over the last 20 iterations fell by less than this fraction from
+    /// the 20 before (0: never).
+    #[arg(long, default_value_t = 0.01)]
+    pub convergence_tolerance: f64,
+    /// Agent samples per minibatch (the paper's 1000).
+    #[arg(long, default_value_t = 1000)]
+    pub batch: usize,
+    /// Passes over each teacher's buffer per iteration.
+    #[arg(long, default_value_t = 1)]
+    pub epochs: usize,
+    /// Actor processes per teacher.
+    #[arg(long, default_value_t = 1)]
+    pub actors_per_teacher: usize,
+    /// Environments per actor (default 16).
+    #[arg(long)]
+    pub envs_per_actor: Option<usize>,
+    /// A checkpoint every this many iterations (and at the end).
+    #[arg(long, default_value_t = train::DEFAULT_CHECKPOINT_EVERY)]
+    pub checkpoint_every: u64,
+    /// Seed of the student, the environments and the minibatches.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Learner threads (default 2).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// No line per iteration on stderr.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
 /// Options of `relform eval`.
 #[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
@@ -151,6 +211,10 @@ pub struct EvalArgs {
     /// Scenario to evaluate in (default: the first checkpoint's, else the built-in one).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// `adaptation`: the formation-adaptation experiment (5 agents, disconnections at steps 144
+    /// and 263 unless `--config` says otherwise); reports the recovery after each.
+    #[arg(long, value_enum, default_value_t = Experiment::Standard)]
+    pub scenario: Experiment,
     /// Number of agents (default: the scenario's).
     #[arg(long)]
     pub agents: Option<usize>,
@@ -191,6 +255,9 @@ pub struct RenderArgs {
     pub controller: Option<ControllerSpec>,
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// `adaptation`: an episode of the formation-adaptation experiment (as `relform eval`).
+    #[arg(long, value_enum, default_value_t = Experiment::Standard)]
+    pub scenario: Experiment,
     #[arg(long)]
     pub level: Option<usize>,
     /// The episode's seed.
@@ -284,6 +351,7 @@ where
     let cli = Cli::parse_from(args);
     let result = match cli.command {
         Command::Train(args) => train::run(&args),
+        Command::Distill(args) => distill::run(&args),
         Command::Eval(args) => evaluate::eval(&args),
         Command::Render(args) => evaluate::render(&args),
         Command::Plot(args) => {
@@ -326,8 +394,9 @@ mod actor_args {
     use std::time::Duration;
 
     use actors::actor::{ActorSettings, actor_seed};
-    use actors::rollout::CollectorSettings;
+    use actors::rollout::{Behaviour, CollectorSettings, DistillSettings};
     use sim::SimConfig;
+    use std::path::PathBuf;
 
     /// What every actor of a run shares.
     #[derive(Args, Debug, Clone, PartialEq)]
@@ -365,6 +434,16 @@ mod actor_args {
         /// Seconds a blocked send may wait before the actor gives up.
         #[arg(long, default_value_t = 600.0)]
         pub backpressure_timeout_s: f64,
+        /// Distillation: every teacher's checkpoint; actor k collects with the team size of
+        /// teacher k mod T (`actors::rollout`).
+        #[arg(long)]
+        pub teacher: Vec<PathBuf>,
+        /// Distillation: the student drives instead of the teacher.
+        #[arg(long)]
+        pub student_drives: bool,
+        /// Distillation: teacher temperature τ.
+        #[arg(long, default_value_t = 1.0)]
+        pub teacher_temperature: f32,
     }
 
     /// Options of `relform actor`.
@@ -408,19 +487,53 @@ mod actor_args {
             if let Some(k) = self.chunks_per_version {
                 args.extend(["--chunks-per-version".into(), k.to_string()]);
             }
-            args.into_iter().map(OsString::from).collect()
+            let mut args: Vec<OsString> = args.into_iter().map(OsString::from).collect();
+            for path in &self.teacher {
+                args.extend(["--teacher".into(), path.clone().into_os_string()]);
+            }
+            if !self.teacher.is_empty() {
+                if self.student_drives {
+                    args.push("--student-drives".into());
+                }
+                args.extend([
+                    "--teacher-temperature".into(),
+                    self.teacher_temperature.to_string().into(),
+                ]);
+            }
+            args
         }
 
         /// The collector of actor `actor_id`.
         pub fn collector(&self, actor_id: u32) -> anyhow::Result<CollectorSettings> {
+            let mut config = SimConfig::from_toml_str(&self.config_toml, "--config-toml")?;
+            let distill = if self.teacher.is_empty() {
+                None
+            } else {
+                let teachers = self
+                    .teacher
+                    .iter()
+                    .map(|path| crate::distill::teacher_policy(path))
+                    .collect::<anyhow::Result<Vec<_>>>()?;
+                config.agents = teachers[actor_id as usize % teachers.len()].agents;
+                Some(DistillSettings {
+                    teachers,
+                    behaviour: if self.student_drives {
+                        Behaviour::Student
+                    } else {
+                        Behaviour::Teacher
+                    },
+                    temperature: self.teacher_temperature,
+                })
+            };
             Ok(CollectorSettings {
-                config: SimConfig::from_toml_str(&self.config_toml, "--config-toml")?,
+                config,
                 envs: self.envs,
                 steps: self.steps,
                 max_episodes: self.max_episodes,
                 seed: actor_seed(self.seed, actor_id),
                 sim_threads: self.sim_threads,
                 per_agent_policies: self.per_agent_policies,
+                distill,
             })
         }
     }

@@ -16,6 +16,15 @@
 //! toward the destination, m/s). `--plot` draws the mean E/G and navigation reward against the
 //! step for all controllers on one figure (the paper's Fig. 4); at each step the mean is over
 //! the episodes still running.
+//!
+//! `--scenario adaptation` is the formation-adaptation experiment (paper §IV-C.3, Fig. 5a): 5
+//! agents, two of which disconnect (at steps 144 and 263 in `configs/mpe-5-adaptation.toml`, the
+//! built-in scenario; `--config` gives another schedule). After each disconnection the ideal
+//! formation is the survivors' preset, and the report counts the steps until E/G is back under
+//! [`CONVERGED`]: the first step from the disconnection on at which it is. An event the team
+//! does not recover from before the episode ends counts with the steps it had left (a lower
+//! bound) in the mean and the 95th percentile, and as not recovered within
+//! [`RECOVERY_WINDOW`] steps.
 
 use anyhow::{Context, bail};
 use serde::Serialize;
@@ -37,6 +46,19 @@ use crate::simulate::{gif_timing, load_config};
 
 /// The E/G under which a formation counts as converged.
 pub const CONVERGED: f64 = 0.05;
+/// Steps within which a team must be back under [`CONVERGED`] after a disconnection.
+pub const RECOVERY_WINDOW: usize = 60;
+/// The adaptation experiment's scenario (`--scenario adaptation`).
+const ADAPTATION_SCENARIO: &str = include_str!("../../configs/mpe-5-adaptation.toml");
+
+/// Which experiment `relform eval` and `relform render` run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Experiment {
+    /// Episodes of the scenario as it is.
+    Standard,
+    /// Formation adaptation: disconnections during the episode, recovery measured.
+    Adaptation,
+}
 
 /// A controller named on the command line.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -135,18 +157,24 @@ fn load_checkpoints(specs: &[ControllerSpec]) -> anyhow::Result<Vec<Option<Check
         .collect()
 }
 
-/// The scenario every controller of a run shares: `config`'s, else the first checkpoint's, else
-/// the defaults; then `agents` and `level`.
+/// The scenario every controller of a run shares: `config`'s, else the built-in adaptation
+/// scenario for that experiment, else the first checkpoint's, else the defaults; then `agents`
+/// and `level`.
 fn shared_scenario(
     checkpoints: &[Option<Checkpoint>],
     config: Option<&Path>,
+    experiment: Experiment,
     agents: Option<usize>,
     level: Option<usize>,
 ) -> anyhow::Result<SimConfig> {
-    let mut sim = match (config, checkpoints.iter().flatten().next()) {
-        (Some(path), _) => load_config(Some(path), None)?,
-        (None, Some(checkpoint)) => checkpoint.config.sim.clone(),
-        (None, None) => SimConfig::default(),
+    let mut sim = match (config, experiment, checkpoints.iter().flatten().next()) {
+        (Some(path), _, _) => load_config(Some(path), None)?,
+        (None, Experiment::Adaptation, _) => SimConfig::from_toml_str(
+            ADAPTATION_SCENARIO,
+            "the built-in adaptation scenario (configs/mpe-5-adaptation.toml)",
+        )?,
+        (None, Experiment::Standard, Some(checkpoint)) => checkpoint.config.sim.clone(),
+        (None, Experiment::Standard, None) => SimConfig::default(),
     };
     if let Some(n) = agents {
         sim.agents = n;
@@ -158,6 +186,11 @@ fn shared_scenario(
         sim.scenario.level = l;
     }
     sim.validate()?;
+    if experiment == Experiment::Adaptation && sim.disconnection.schedule.is_empty() {
+        bail!(
+            "the adaptation experiment needs disconnections: the scenario's [disconnection] schedule is empty"
+        );
+    }
     Ok(sim)
 }
 
@@ -188,16 +221,6 @@ fn prepare(
                 );
             }
             sim.scenario.leader_speed = trained.scenario.leader_speed;
-            let fits = |c: &SimConfig| {
-                let layout = sim::ObsLayout::new(c.slots());
-                format!(
-                    "{} agents, {} observation slots of {} floats, {} actions",
-                    c.agents,
-                    c.slots(),
-                    layout.width(),
-                    c.vehicle.actions.len()
-                )
-            };
             // The scenario's own network shape first, so a mismatch names the tensor too.
             crate::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
                 .and_then(|fresh| ckpt.load_params(&fresh.params))
@@ -210,9 +233,9 @@ fn prepare(
                 .with_context(|| {
                     format!(
                         "controller `{spec}`: the scenario ({}) does not fit {} (trained with {})",
-                        fits(&sim),
+                        crate::checkpoint::layout_description(&sim),
                         ckpt.path.display(),
-                        fits(trained)
+                        crate::checkpoint::layout_description(trained)
                     )
                 })?;
             let net = ckpt.network()?;
@@ -235,6 +258,8 @@ struct EpisodeRecord {
     pub formation_error: Vec<f64>,
     /// Mean r_navi over the active agents per second, m/s.
     pub progress: Vec<f64>,
+    /// Agents present.
+    pub present: Vec<usize>,
 }
 
 impl EpisodeRecord {
@@ -247,6 +272,40 @@ impl EpisodeRecord {
             Some(_) => None,
         }
     }
+
+    /// Every disconnection of the episode and the recovery from it (module docs).
+    fn recoveries(&self) -> Vec<Recovery> {
+        let last = self.formation_error.len();
+        (1..self.present.len())
+            .filter(|&t| self.present[t] < self.present[t - 1])
+            .map(|t| {
+                // Index t is the state after decision step t − 1, the step that began with
+                // the disconnection; k more indices are k + 1 decision steps of the new team.
+                let back = self.formation_error[t..]
+                    .iter()
+                    .position(|&e| e < CONVERGED);
+                Recovery {
+                    step: t - 1,
+                    agents_after: self.present[t],
+                    steps: back.map_or(last - t, |k| k + 1),
+                    recovered: back.is_some(),
+                }
+            })
+            .collect()
+    }
+}
+
+/// One disconnection and the team's recovery from it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Recovery {
+    /// The decision step at whose start the agent disconnected (as the schedule counts).
+    step: usize,
+    agents_after: usize,
+    /// Decision steps from `step` on until E/G is under [`CONVERGED`] (1: right after the
+    /// disconnection's own step), or until the episode ended.
+    steps: usize,
+    /// Whether E/G got back under [`CONVERGED`] before the episode ended.
+    recovered: bool,
 }
 
 /// Runs episode `seed` of `prepared`, recording it (and tracing it into `trace`).
@@ -261,7 +320,7 @@ fn record_episode(
         t.episode(world)?;
     }
     let dt = world.params().kinematics.dt as f64;
-    let (mut formation_error, mut progress) = (Vec::new(), Vec::new());
+    let (mut formation_error, mut progress, mut present) = (Vec::new(), Vec::new(), Vec::new());
     let stats = run_episode(world, prepared.controller.as_mut(), |w| {
         if let Some(t) = trace.as_deref_mut() {
             t.step(w)?;
@@ -270,12 +329,14 @@ fn record_episode(
         let active: Vec<usize> = (0..w.agents()).filter(|&i| w.is_active(i)).collect();
         let navi: f64 = active.iter().map(|&i| w.reward(i).navi as f64).sum();
         progress.push(navi / active.len().max(1) as f64 / dt);
+        present.push(active.len());
         Ok(())
     })?;
     Ok(EpisodeRecord {
         stats,
         formation_error,
         progress,
+        present,
     })
 }
 
@@ -366,6 +427,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let scenario = shared_scenario(
         &checkpoints,
         args.config.as_deref(),
+        args.scenario,
         args.agents,
         args.level,
     )?;
@@ -380,26 +442,38 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         (Some(path), 1) => Some(TraceWriter::create(path)?),
         (Some(_), n) => bail!("--trace records one controller's episodes, not {n} controllers'"),
     };
-    let (mut summaries, mut curves) = (Vec::new(), Vec::new());
+    let (mut summaries, mut curves, mut adaptations) = (Vec::new(), Vec::new(), Vec::new());
     for p in &mut prepared {
         let records: Vec<EpisodeRecord> = (0..args.episodes as u64)
             .map(|k| record_episode(p, args.seed + k, trace.as_mut()))
             .collect::<anyhow::Result<_>>()?;
-        let summary = EvalSummary::of(&p.spec, &p.world, args.seed, &records);
-        if args.json {
-            println!("{}", serde_json::to_string(&summary)?);
-        }
-        summaries.push(summary);
         curves.push(crate::plot::ComparisonCurves {
             name: p.spec.label(),
             formation_error: mean_by_step(records.iter().map(|r| &r.formation_error[..])),
             progress: mean_by_step(records.iter().map(|r| &r.progress[..])),
         });
+        if args.scenario == Experiment::Adaptation {
+            let summary = AdaptationSummary::of(&p.spec, &records);
+            if args.json {
+                println!("{}", serde_json::to_string(&summary)?);
+            }
+            adaptations.push(summary);
+            continue;
+        }
+        let summary = EvalSummary::of(&p.spec, &p.world, args.seed, &records);
+        if args.json {
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        summaries.push(summary);
     }
     if let Some(t) = trace {
         t.finish()?;
     }
-    let table = markdown_table(&summaries);
+    let table = if args.scenario == Experiment::Adaptation {
+        adaptation_table(&adaptations)
+    } else {
+        markdown_table(&summaries)
+    };
     if !args.json {
         print!("{table}");
     }
@@ -407,10 +481,160 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         std::fs::write(path, &table).with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.plot {
-        crate::plot::plot_comparison(&curves, path)?;
+        match args.scenario {
+            Experiment::Standard => crate::plot::plot_comparison(&curves, path)?,
+            Experiment::Adaptation => {
+                let events: Vec<f64> = scenario
+                    .disconnection
+                    .schedule
+                    .iter()
+                    .map(|d| d.step as f64)
+                    .collect();
+                crate::plot::plot_adaptation(&curves, &events, CONVERGED, path)?
+            }
+        }
         eprintln!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// What `relform eval --scenario adaptation --json` prints, one object per controller.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct AdaptationSummary {
+    pub controller: String,
+    pub label: String,
+    pub episodes: usize,
+    /// Disconnections over all episodes.
+    pub events: usize,
+    /// The fraction of events after which E/G was under [`CONVERGED`] within
+    /// [`RECOVERY_WINDOW`] steps.
+    pub recovered_within_60_rate: f64,
+    /// Steps to recover, over all events (module docs for those never recovered).
+    pub recovery_steps_mean: f64,
+    /// Their 95th percentile (nearest rank).
+    pub recovery_steps_p95: f64,
+    /// Events after which E/G never got back under [`CONVERGED`].
+    pub unrecovered_events: usize,
+    pub collision_free_rate: f64,
+    /// E/G averaged over the second half of each episode, then over episodes.
+    pub mean_formation_error_normalized: f64,
+    /// The same figures per team size after the event.
+    pub by_team: Vec<TeamRecovery>,
+}
+
+/// The recovery into one team size.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TeamRecovery {
+    /// Agents left after the disconnection.
+    pub agents: usize,
+    pub events: usize,
+    /// The mean step of the disconnections.
+    pub step_mean: f64,
+    pub recovered_within_60_rate: f64,
+    pub recovery_steps_mean: f64,
+    pub recovery_steps_p95: f64,
+}
+
+/// (rate within the window, mean, 95th percentile) of recoveries.
+fn recovery_figures(events: &[Recovery]) -> (f64, f64, f64) {
+    if events.is_empty() {
+        return (0.0, 0.0, 0.0);
+    }
+    let n = events.len() as f64;
+    let within = events
+        .iter()
+        .filter(|e| e.recovered && e.steps <= RECOVERY_WINDOW)
+        .count() as f64;
+    let mut steps: Vec<usize> = events.iter().map(|e| e.steps).collect();
+    steps.sort_unstable();
+    let rank = (0.95 * n).ceil() as usize;
+    let mean = steps.iter().sum::<usize>() as f64 / n;
+    (within / n, mean, steps[rank.max(1) - 1] as f64)
+}
+
+impl AdaptationSummary {
+    fn of(spec: &ControllerSpec, records: &[EpisodeRecord]) -> Self {
+        let events: Vec<Recovery> = records.iter().flat_map(|r| r.recoveries()).collect();
+        let (rate, mean, p95) = recovery_figures(&events);
+        let n = records.len().max(1) as f64;
+        let mut teams: Vec<usize> = events.iter().map(|e| e.agents_after).collect();
+        teams.sort_unstable_by(|a, b| b.cmp(a));
+        teams.dedup();
+        let by_team = teams
+            .into_iter()
+            .map(|agents| {
+                let own: Vec<Recovery> = events
+                    .iter()
+                    .filter(|e| e.agents_after == agents)
+                    .copied()
+                    .collect();
+                let (rate, mean, p95) = recovery_figures(&own);
+                TeamRecovery {
+                    agents,
+                    events: own.len(),
+                    step_mean: own.iter().map(|e| e.step as f64).sum::<f64>() / own.len() as f64,
+                    recovered_within_60_rate: rate,
+                    recovery_steps_mean: mean,
+                    recovery_steps_p95: p95,
+                }
+            })
+            .collect();
+        AdaptationSummary {
+            controller: spec.to_string(),
+            label: spec.label(),
+            episodes: records.len(),
+            events: events.len(),
+            recovered_within_60_rate: rate,
+            recovery_steps_mean: mean,
+            recovery_steps_p95: p95,
+            unrecovered_events: events.iter().filter(|e| !e.recovered).count(),
+            collision_free_rate: records.iter().filter(|r| r.stats.collisions == 0).count() as f64
+                / n,
+            mean_formation_error_normalized: records
+                .iter()
+                .map(|r| r.stats.second_half_formation_error_normalized)
+                .sum::<f64>()
+                / n,
+            by_team,
+        }
+    }
+}
+
+/// One row per controller and team size after a disconnection.
+fn adaptation_table(summaries: &[AdaptationSummary]) -> String {
+    let mut out = String::from(
+        "| controller | into | events | recovered within 60 steps | recovery steps (mean) | (p95) | collision-free |\n|---|---|---|---|---|---|---|\n",
+    );
+    for s in summaries {
+        let rows = s
+            .by_team
+            .iter()
+            .map(|t| {
+                (
+                    format!("{} agents", t.agents),
+                    t.events,
+                    t.recovered_within_60_rate,
+                    t.recovery_steps_mean,
+                    t.recovery_steps_p95,
+                )
+            })
+            .chain([(
+                "all".to_string(),
+                s.events,
+                s.recovered_within_60_rate,
+                s.recovery_steps_mean,
+                s.recovery_steps_p95,
+            )]);
+        for (into, events, rate, mean, p95) in rows {
+            out.push_str(&format!(
+                "| {} | {into} | {events} | {:.1} % | {mean:.1} | {p95:.0} | {:.1} % |\n",
+                s.label,
+                100.0 * rate,
+                100.0 * s.collision_free_rate
+            ));
+        }
+    }
+    out
 }
 
 /// The mean over series at each index, over the series that reach it.
@@ -542,7 +766,13 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| ControllerSpec::Policy(args.checkpoint.clone()));
     let mut checkpoints = load_checkpoints(std::slice::from_ref(&spec))?;
-    let scenario = shared_scenario(&checkpoints, args.config.as_deref(), None, args.level)?;
+    let scenario = shared_scenario(
+        &checkpoints,
+        args.config.as_deref(),
+        args.scenario,
+        None,
+        args.level,
+    )?;
     let mut prepared = prepare(
         &spec,
         checkpoints.pop().flatten(),
@@ -603,9 +833,9 @@ mod tests {
         );
     }
 
-    #[test]
-    fn convergence_is_the_step_after_the_last_one_above_the_bar() {
-        let record = |errors: &[f64]| EpisodeRecord {
+    /// An episode record with these E/G values and agents present at each step.
+    fn record(errors: &[f64], present: &[usize]) -> EpisodeRecord {
+        EpisodeRecord {
             stats: sim::EpisodeStats {
                 seed: 0,
                 level: 0,
@@ -624,7 +854,13 @@ mod tests {
             },
             formation_error: errors.to_vec(),
             progress: Vec::new(),
-        };
+            present: present.to_vec(),
+        }
+    }
+
+    #[test]
+    fn convergence_is_the_step_after_the_last_one_above_the_bar() {
+        let record = |errors: &[f64]| record(errors, &[]);
         assert_eq!(
             record(&[0.5, 0.04, 0.2, 0.01, 0.02]).convergence_step(),
             Some(3)
@@ -635,6 +871,48 @@ mod tests {
             mean_by_step([&[1.0, 2.0, 3.0][..], &[3.0][..]].into_iter()),
             vec![2.0, 2.0, 3.0]
         );
+    }
+
+    #[test]
+    fn recovery_counts_the_steps_of_the_smaller_team_until_e_over_g_is_under_the_bar() {
+        // Index t is after decision step t − 1: an agent leaves at the start of step 2 (index
+        // 3 has 3 agents); E/G is under 0.05 again at index 5, after 3 steps of the new team.
+        // The second event, at step 5, is never recovered: 2 steps were left.
+        let r = record(
+            &[0.3, 0.02, 0.01, 0.2, 0.1, 0.04, 0.3, 0.4],
+            &[4, 4, 4, 3, 3, 3, 2, 2],
+        );
+        let events = r.recoveries();
+        assert_eq!(
+            events,
+            vec![
+                Recovery {
+                    step: 2,
+                    agents_after: 3,
+                    steps: 3,
+                    recovered: true
+                },
+                Recovery {
+                    step: 5,
+                    agents_after: 2,
+                    steps: 2,
+                    recovered: false
+                },
+            ]
+        );
+        // Within 60 steps: the first only. Mean (3 + 2) / 2; nearest-rank p95 of {2, 3} is 3.
+        assert_eq!(recovery_figures(&events), (0.5, 2.5, 3.0));
+        let slow: Vec<Recovery> = (1..=100)
+            .map(|k| Recovery {
+                step: 0,
+                agents_after: 3,
+                steps: k,
+                recovered: true,
+            })
+            .collect();
+        // 60 of 100 within the window; p95 by nearest rank is the 95th value.
+        assert_eq!(recovery_figures(&slow), (0.6, 50.5, 95.0));
+        assert!(record(&[0.1, 0.1], &[3, 3]).recoveries().is_empty());
     }
 
     /// The best of each column is bold, whichever way is better; a column without values
@@ -688,6 +966,7 @@ mod tests {
             seed: 5,
             sim_threads: 1,
             per_agent_policies: false,
+            distill: None,
         };
         let mut collector = Collector::new(&settings, 3).unwrap();
         let dims = collector.dims();

@@ -3,7 +3,8 @@
 //! [`train`] runs the loop: [`transport`] receives rollout chunks from the actor processes in
 //! shared memory, [`mappo`] updates the networks ([`gae`], [`popart`], [`optim`]),
 //! [`curriculum`] raises the obstacle level, [`metrics`] and [`checkpoint`] record the run
-//! ([`run_config`] is what it is made of). [`evaluate`] drives trained policies and the
+//! ([`run_config`] is what it is made of). [`distill`] trains one student from teachers for
+//! several team sizes. [`evaluate`] drives trained policies and the
 //! baselines, [`plot`] draws a run's curves, [`drive`] runs one real vehicle's policy (and the
 //! simulator standing in for the cars); `relform sim` and `relform bench` drive the simulator
 //! and measure throughput.
@@ -20,6 +21,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod curriculum;
+pub mod distill;
 pub mod drive;
 pub mod evaluate;
 pub mod gae;
@@ -29,6 +31,7 @@ pub mod optim;
 pub mod plot;
 pub mod popart;
 pub mod run_config;
+mod sequences;
 mod simulate;
 pub mod train;
 pub mod transport;

@@ -5,11 +5,9 @@
 //! 1. **Advantages** (`gae`): per agent row of every chunk, with the values the actors stored.
 //! 2. **Value normalization** (`popart`): the batch's targets update (μ, σ); PopArt rescales the
 //!    critic's head so its predictions are preserved.
-//! 3. **Recurrent data chunks**: every rollout chunk of T steps is cut into T / L sequences of
-//!    L = `data_chunk_length` steps. A sequence starts from the GRU state the behaviour policy
-//!    had there: the chunk carries it at step 0; at step kL it is recomputed by running the
-//!    networks over the chunk (without gradients) from that state — in sync mode the very
-//!    behaviour network, so the recomputation is exact. Masks reset the state at episode starts.
+//! 3. **Recurrent data chunks** (`sequences`): every rollout chunk of T steps is cut into T / L
+//!    sequences of L = `data_chunk_length` steps, each starting from the GRU state the behaviour
+//!    policy had there. Masks reset the state at episode starts.
 //! 4. **Epochs**: `epochs` passes over the batch, in `minibatches` random groups of sequences,
 //!    each minimizing
 //!    L = −E[min(ρ Â, clip(ρ, 1 ± ε) Â)] − c_H E[H(π)] + c_V E[max(ℓ(G̃ − V), ℓ(G̃ − V_clip))],
@@ -34,6 +32,7 @@ use shm_schema::rollout_chunk::ChunkView;
 use crate::gae;
 use crate::optim::{Adam, AdamConfig, clip_factor, gradient_norm};
 use crate::popart::{ValueNormalization, ValueNormalizer};
+use crate::sequences::{Network, SequenceLayout, episode_masks, start_states};
 
 /// The hyperparameters of MAPPO. Defaults: the paper (§IV-A) where it states a value, otherwise
 /// the MAPPO reference implementation's (`on-policy`, `config.py`).
@@ -390,20 +389,7 @@ impl Mappo {
             advantages.push(a);
             targets.push(g);
         }
-        // Episode masks: 0 where an episode starts at step t (its environment was done at t − 1).
-        let masks: Vec<Vec<f32>> = chunks
-            .iter()
-            .map(|k| {
-                (0..steps * rows)
-                    .map(|i| {
-                        let (t, row) = (i / rows, i % rows);
-                        let env = row / d.slots as usize;
-                        let starts = t > 0 && k.dones[(t - 1) * d.envs as usize + env] != 0;
-                        if starts { 0.0 } else { 1.0 }
-                    })
-                    .collect()
-            })
-            .collect();
+        let masks: Vec<Vec<f32>> = chunks.iter().map(episode_masks).collect();
         let active: Vec<&[u8]> = chunks.iter().map(|k| &k.active[..steps * rows]).collect();
 
         // Explained variance and the normalizer update, over active samples.
@@ -457,37 +443,23 @@ impl Mappo {
         // Start states of every sequence: the stored one at step 0, recomputed at kL.
         let mut actor_h0 = Vec::with_capacity(sequences * hidden);
         let mut critic_h0 = Vec::with_capacity(sequences * hidden);
-        for (k, chunk) in chunks.iter().enumerate() {
-            let mask = Tensor::from_slice(&masks[k], (steps * rows, 1), &device)?;
-            for (is_actor, input, width, stored, out) in [
-                (true, chunk.obs, w, chunk.actor_hidden, &mut actor_h0),
-                (
-                    false,
-                    chunk.shared_obs,
-                    sw,
-                    chunk.critic_hidden,
-                    &mut critic_h0,
-                ),
-            ] {
-                out.extend_from_slice(stored);
-                if per_chunk > 1 {
-                    let x = Tensor::from_slice(
-                        &input[..steps * rows * width],
-                        (steps * rows, width),
-                        &device,
-                    )?;
-                    let h = Tensor::from_slice(stored, (rows, hidden), &device)?;
-                    let (_, states) = if is_actor {
-                        self.net.actor_sequence(&x, &h, &mask, steps)?
-                    } else {
-                        self.net.critic_sequence(&x, &h, &mask, steps)?
-                    };
-                    for s in 1..per_chunk {
-                        let after = states.narrow(0, (s * len - 1) * rows, rows)?;
-                        out.extend(after.flatten_all()?.to_vec1::<f32>()?);
-                    }
-                }
-            }
+        for (chunk, masks) in chunks.iter().zip(&masks) {
+            actor_h0.extend(start_states(
+                &self.net,
+                Network::Actor,
+                chunk,
+                masks,
+                len,
+                &device,
+            )?);
+            critic_h0.extend(start_states(
+                &self.net,
+                Network::Critic,
+                chunk,
+                masks,
+                len,
+                &device,
+            )?);
         }
 
         // Time-major (L, sequences) layouts, sequences ordered (chunk, k, row).
@@ -604,34 +576,6 @@ fn huber(x: &Tensor, delta: f64) -> candle_core::Result<Tensor> {
     let inner = abs.clamp(0.0, delta)?;
     // ½ min(|x|, δ)² + δ (|x| − min(|x|, δ))
     (inner.sqr()? * 0.5)? + ((abs - &inner)? * delta)?
-}
-
-/// How chunks of T steps and `rows` agent rows become sequences of `len` steps.
-#[derive(Clone, Copy)]
-struct SequenceLayout {
-    len: usize,
-    /// T / len.
-    per_chunk: usize,
-    rows: usize,
-}
-
-impl SequenceLayout {
-    /// Rows of `width` values from step-major chunk sections ((T or more) · rows · width each)
-    /// to one (len · sequences, width) array: row t · sequences + s is step t of sequence s,
-    /// sequences numbered (chunk, k, row) for the k-th `len` steps of a chunk.
-    fn time_major(&self, sources: &[&[f32]], width: usize) -> Vec<f32> {
-        let span = self.rows * width;
-        let mut out = Vec::with_capacity(self.len * sources.len() * self.per_chunk * span);
-        for t in 0..self.len {
-            for src in sources {
-                for k in 0..self.per_chunk {
-                    let at = (k * self.len + t) * span;
-                    out.extend_from_slice(&src[at..at + span]);
-                }
-            }
-        }
-        out
-    }
 }
 
 /// The whole batch, time-major.
@@ -934,6 +878,7 @@ mod tests {
             seed: 4,
             sim_threads: 1,
             per_agent_policies: per_agent,
+            distill: None,
         };
         let collector = Collector::new(&settings, 9).unwrap();
         let params = sim::WorldParams::new(settings.config.clone()).unwrap();

@@ -9,6 +9,8 @@
 //!   skipped.
 //! - [`plot_comparison`]: controllers side by side (`relform eval --plot`, the paper's Fig. 4):
 //!   mean E/G and navigation reward against the episode step.
+//! - [`plot_adaptation`]: mean E/G against the step through disconnections (`relform eval
+//!   --scenario adaptation --plot`, the paper's Fig. 5a), the events and the threshold marked.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -176,7 +178,7 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
             let path = out_dir.join(file);
             {
                 let root = BitMapBackend::new(&path, SIZE).into_drawing_area();
-                draw(&root, chart, x_range)
+                draw(&root, chart, x_range, &Marks::default())
                     .and_then(|()| {
                         root.present()
                             .map_err(|e| anyhow!("cannot write the PNG: {e}"))
@@ -250,10 +252,78 @@ pub fn plot_comparison(curves: &[ComparisonCurves], path: &Path) -> Result<()> {
     ];
     let root = BitMapBackend::new(path, (2 * SIZE.0, SIZE.1)).into_drawing_area();
     for (area, chart) in root.split_evenly((1, 2)).iter().zip(&charts) {
-        draw(area, chart, x_range).with_context(|| format!("cannot draw {}", path.display()))?;
+        draw(area, chart, x_range, &Marks::default())
+            .with_context(|| format!("cannot draw {}", path.display()))?;
     }
     root.present()
         .map_err(|e| anyhow!("cannot write the PNG {}: {e}", path.display()))
+}
+
+/// Writes one PNG: E/G against the episode step, one line per controller, a dashed vertical
+/// line at every disconnection step in `events` and a horizontal one at `threshold`.
+pub fn plot_adaptation(
+    curves: &[ComparisonCurves],
+    events: &[f64],
+    threshold: f64,
+    path: &Path,
+) -> Result<()> {
+    if curves.len() > COLORS.len() {
+        bail!(
+            "an adaptation plot tells {} controllers apart, not {}",
+            COLORS.len(),
+            curves.len()
+        );
+    }
+    register_embedded_font()?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
+    }
+    let longest = curves
+        .iter()
+        .map(|c| c.formation_error.len())
+        .max()
+        .unwrap_or(1);
+    let chart = Chart {
+        caption: "Formation adaptation: E/G through disconnections",
+        x_label: "step",
+        y_label: "E/G (mean over episodes)",
+        y_range: YRange::FromZero(2.0 * threshold),
+        legend: SeriesLabelPosition::UpperRight,
+        series: curves
+            .iter()
+            .map(|c| {
+                let points = c.formation_error.iter().enumerate();
+                (
+                    c.name.clone(),
+                    points.map(|(t, &y)| (t as f64, y)).collect(),
+                )
+            })
+            .collect(),
+    };
+    let marks = Marks {
+        vertical: events.to_vec(),
+        horizontal: Some(threshold),
+    };
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    draw(
+        &root,
+        &chart,
+        padded(0.0, longest.saturating_sub(1) as f64),
+        &marks,
+    )
+    .with_context(|| format!("cannot draw {}", path.display()))?;
+    root.present()
+        .map_err(|e| anyhow!("cannot write the PNG {}: {e}", path.display()))
+}
+
+/// Dashed reference lines drawn over a chart's series.
+#[derive(Default)]
+struct Marks {
+    /// x positions of vertical lines.
+    vertical: Vec<f64>,
+    /// y position of a horizontal line.
+    horizontal: Option<f64>,
 }
 
 fn read_points(path: &Path) -> Result<Vec<Point>> {
@@ -327,6 +397,7 @@ fn draw(
     root: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
     chart: &Chart,
     (x_low, x_high): (f64, f64),
+    marks: &Marks,
 ) -> Result<()> {
     root.fill(&WHITE)
         .map_err(|e| anyhow!("cannot fill the background: {e}"))?;
@@ -369,6 +440,19 @@ fn draw(
             .label(label.as_str())
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], color.stroke_width(2)));
         labelled += 1;
+    }
+    let dashed = |from: (f64, f64), to: (f64, f64)| {
+        DashedLineSeries::new([from, to], 6, 4, BLACK.mix(0.6).stroke_width(1))
+    };
+    for &x in &marks.vertical {
+        context
+            .draw_series(dashed((x, y_low), (x, y_high)))
+            .map_err(|e| anyhow!("cannot draw the mark at x = {x}: {e}"))?;
+    }
+    if let Some(y) = marks.horizontal {
+        context
+            .draw_series(dashed((x_low, y), (x_high, y)))
+            .map_err(|e| anyhow!("cannot draw the mark at y = {y}: {e}"))?;
     }
     if chart.series.len() > 1 && labelled > 0 {
         context

@@ -85,7 +85,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
 /// The learner's threads: rayon's pool, in which the actor's and the critic's halves of each
 /// minibatch step run side by side (`mappo`). candle's own pools stay at one thread, so the two
 /// halves do not oversubscribe the cores. Both pools read these at first use: set them before.
-fn set_network_threads(threads: usize) {
+pub(crate) fn set_network_threads(threads: usize) {
     // SAFETY: called before this process starts any thread (loading configurations and
     // checkpoints starts none).
     unsafe {
@@ -254,6 +254,9 @@ impl Trainer {
             per_agent_policies: self.config.mappo.per_agent_policies,
             chunks_per_version: (r.mode == RolloutMode::Sync).then_some(r.chunks_per_actor as u64),
             backpressure_timeout_s: COLLECT_TIMEOUT.as_secs_f64(),
+            teacher: Vec::new(),
+            student_drives: false,
+            teacher_temperature: 1.0,
         };
         let transport = Transport::start(TransportSettings {
             run_id: launch.run_id,
@@ -479,7 +482,7 @@ fn max_episodes(r: &RolloutConfig) -> usize {
 }
 
 /// A run id no other run on this machine is using (the transport refuses one in use).
-fn run_id() -> u64 {
+pub(crate) fn run_id() -> u64 {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64);

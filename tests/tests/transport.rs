@@ -42,6 +42,9 @@ fn launch(run_id: u64, chunks_per_version: Option<u64>) -> ActorLaunch {
         per_agent_policies: false,
         chunks_per_version,
         backpressure_timeout_s: 60.0,
+        teacher: Vec::new(),
+        student_drives: false,
+        teacher_temperature: 1.0,
     }
 }
 
@@ -55,6 +58,7 @@ fn local_collector(l: &ActorLaunch, actor: u32) -> Collector {
         seed: actor_seed(l.seed, actor),
         sim_threads: l.sim_threads,
         per_agent_policies: l.per_agent_policies,
+        distill: None,
     };
     Collector::new(&settings, l.policy_seed).unwrap()
 }

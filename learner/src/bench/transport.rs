@@ -332,6 +332,7 @@ fn rollout(args: &TransportBenchArgs) -> anyhow::Result<Line> {
         seed: 1,
         sim_threads: 1,
         per_agent_policies: false,
+        distill: None,
     };
     let mut collector = Collector::new(&settings, 1)?;
     let dims = collector.dims();
