@@ -339,6 +339,7 @@ mod tests {
             curriculum: CurriculumPlan::default(),
             mappo: MappoConfig::default(),
             sim,
+            init_from: None,
         }
     }
 

@@ -102,6 +102,11 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its checkpoint.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// Start the networks from this run's or file's parameters (fine-tuning, e.g. an MPE policy
+    /// in the MVE setting) instead of a fresh initialization; optimizer, value normalizer and
+    /// counters start fresh. Its observation layout must be this scenario's.
+    #[arg(long, conflicts_with = "resume")]
+    pub init_from: Option<PathBuf>,
     /// Actor processes (default: one per core).
     #[arg(long, conflicts_with = "resume")]
     pub actors: Option<usize>,

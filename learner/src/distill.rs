@@ -237,6 +237,7 @@ pub fn run(args: &DistillArgs) -> anyhow::Result<()> {
         curriculum: CurriculumPlan::Fixed(vec![(student.scenario.level, u64::MAX)]),
         mappo: MappoConfig::default(),
         sim: student,
+        init_from: None,
     };
     config.validate()?;
     crate::train::set_network_threads(args.threads.unwrap_or(2));

@@ -93,6 +93,9 @@ pub struct RunConfig {
     pub curriculum: CurriculumPlan,
     pub mappo: MappoConfig,
     pub sim: SimConfig,
+    /// The checkpoint the networks started from (`--init-from`), if not freshly initialized.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<String>,
 }
 
 /// The training settings a `--train-config` file may give (every key optional).

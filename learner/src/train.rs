@@ -73,13 +73,18 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             (fresh_config(args)?, None, run_dir)
         }
     };
+    let init = args
+        .init_from
+        .as_deref()
+        .map(Checkpoint::load)
+        .transpose()?;
     set_network_threads(args.threads.unwrap_or(match config.rollout.mode {
         RolloutMode::Sync => cores().min(2),
         RolloutMode::Async => 1,
     }));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     std::fs::write(run_dir.join("config.toml"), config.to_toml()?)?;
-    Trainer::new(config, resumed, run_dir, !args.no_progress)?.train()
+    Trainer::new(config, resumed, init, run_dir, !args.no_progress)?.train()
 }
 
 /// The learner's threads: rayon's pool, in which the actor's and the critic's halves of each
@@ -129,6 +134,10 @@ fn fresh_config(args: &TrainArgs) -> anyhow::Result<RunConfig> {
         curriculum,
         mappo,
         sim,
+        init_from: args
+            .init_from
+            .as_ref()
+            .map(|p| checkpoint::resolve(p).display().to_string()),
     };
     config.validate()?;
     Ok(config)
@@ -158,11 +167,22 @@ impl Trainer {
     fn new(
         config: RunConfig,
         resumed: Option<Checkpoint>,
+        init: Option<Checkpoint>,
         run_dir: PathBuf,
         show_progress: bool,
     ) -> anyhow::Result<Self> {
         let net =
             checkpoint::network_for(&config.sim, config.mappo.per_agent_policies, config.seed)?;
+        if let Some(ckpt) = init {
+            ckpt.load_params(&net.params).with_context(|| {
+                format!(
+                    "--init-from {}: its network ({}) does not fit this run's ({})",
+                    ckpt.path.display(),
+                    checkpoint::layout_description(&ckpt.config.sim),
+                    checkpoint::layout_description(&config.sim)
+                )
+            })?;
+        }
         let mut mappo = Mappo::new(config.mappo.clone(), net)?;
         let mut trainer = Trainer {
             curriculum: Curriculum::new(config.curriculum.clone(), config.sim.scenario.level),

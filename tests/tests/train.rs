@@ -146,6 +146,61 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
     for png in out.lines() {
         assert!(std::fs::read(png).unwrap().starts_with(b"\x89PNG"), "{png}");
     }
+
+    // Fine-tuning starts from the run's networks: with no steps of its own, the new run's
+    // policy drives the same episodes exactly as the run's.
+    let tuned = dir.join("tuned");
+    stdout_of(
+        &relform()
+            .args([
+                "train",
+                "--no-progress",
+                "--total-env-steps",
+                "0",
+                "--init-from",
+            ])
+            .arg(&run)
+            .args(run_files(&scenario, &training, &tuned))
+            .output()
+            .unwrap(),
+    );
+    let eval = |checkpoint: &Path| {
+        let out = stdout_of(
+            &relform()
+                .args([
+                    "eval",
+                    "--episodes",
+                    "4",
+                    "--seed",
+                    "7",
+                    "--json",
+                    "--checkpoint",
+                ])
+                .arg(checkpoint)
+                .output()
+                .unwrap(),
+        );
+        let mut summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+        summary["controller"] = serde_json::Value::Null;
+        summary["label"] = serde_json::Value::Null;
+        summary
+    };
+    assert_eq!(eval(&tuned), eval(&run));
+    let four = dir.join("four.toml");
+    std::fs::write(&four, TINY_SCENARIO.replace("agents = 3", "agents = 4")).unwrap();
+    let refused = relform()
+        .args(["train", "--no-progress", "--init-from"])
+        .arg(&run)
+        .args(run_files(&four, &training, &dir.join("never")))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success()
+            && stderr.contains("3 observation slots")
+            && stderr.contains("4 observation slots"),
+        "{stderr}"
+    );
 }
 
 fn children(pid: u32) -> Vec<u32> {
