@@ -525,17 +525,13 @@ impl<'a> Distillation<'a> {
             }
         }
         let masks: Vec<Vec<f32>> = chunks.iter().map(|k| episode_masks(k)).collect();
-        let mut h0 = Vec::with_capacity(sequences * HIDDEN);
-        for (chunk, m) in chunks.iter().zip(&masks) {
-            h0.extend(start_states(
-                &self.net,
-                Network::Actor,
-                chunk,
-                m,
-                len,
-                &device,
-            )?);
-        }
+        let h0 = start_states(
+            &self.net,
+            Network::Actor,
+            chunks.iter().copied().zip(&masks),
+            len,
+            &device,
+        )?;
         let layout = SequenceLayout {
             len,
             per_chunk,

@@ -441,26 +441,20 @@ impl Mappo {
         let started = Instant::now();
 
         // Start states of every sequence: the stored one at step 0, recomputed at kL.
-        let mut actor_h0 = Vec::with_capacity(sequences * hidden);
-        let mut critic_h0 = Vec::with_capacity(sequences * hidden);
-        for (chunk, masks) in chunks.iter().zip(&masks) {
-            actor_h0.extend(start_states(
-                &self.net,
-                Network::Actor,
-                chunk,
-                masks,
-                len,
-                &device,
-            )?);
-            critic_h0.extend(start_states(
-                &self.net,
-                Network::Critic,
-                chunk,
-                masks,
-                len,
-                &device,
-            )?);
-        }
+        let actor_h0 = start_states(
+            &self.net,
+            Network::Actor,
+            chunks.iter().zip(&masks),
+            len,
+            &device,
+        )?;
+        let critic_h0 = start_states(
+            &self.net,
+            Network::Critic,
+            chunks.iter().zip(&masks),
+            len,
+            &device,
+        )?;
 
         // Time-major (L, sequences) layouts, sequences ordered (chunk, k, row).
         let layout = SequenceLayout {

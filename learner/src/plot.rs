@@ -201,18 +201,7 @@ pub struct ComparisonCurves {
 /// Writes one PNG with two charts side by side: E/G and navigation reward against the episode
 /// step, one line per controller.
 pub fn plot_comparison(curves: &[ComparisonCurves], path: &Path) -> Result<()> {
-    if curves.len() > COLORS.len() {
-        bail!(
-            "a comparison plot tells {} controllers apart, not {}",
-            COLORS.len(),
-            curves.len()
-        );
-    }
-    register_embedded_font()?;
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
-    }
+    prepare_figure(curves.len(), "a comparison plot", path)?;
     let indexed = |values: &[f64]| -> Vec<(f64, f64)> {
         values
             .iter()
@@ -267,18 +256,7 @@ pub fn plot_adaptation(
     threshold: f64,
     path: &Path,
 ) -> Result<()> {
-    if curves.len() > COLORS.len() {
-        bail!(
-            "an adaptation plot tells {} controllers apart, not {}",
-            COLORS.len(),
-            curves.len()
-        );
-    }
-    register_embedded_font()?;
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
-    }
+    prepare_figure(curves.len(), "an adaptation plot", path)?;
     let longest = curves
         .iter()
         .map(|c| c.formation_error.len())
@@ -315,6 +293,23 @@ pub fn plot_adaptation(
     .with_context(|| format!("cannot draw {}", path.display()))?;
     root.present()
         .map_err(|e| anyhow!("cannot write the PNG {}: {e}", path.display()))
+}
+
+/// Checks that `what` can tell `controllers` apart by colour, loads the font and creates
+/// `path`'s directory.
+fn prepare_figure(controllers: usize, what: &str, path: &Path) -> Result<()> {
+    if controllers > COLORS.len() {
+        bail!(
+            "{what} tells {} controllers apart, not {controllers}",
+            COLORS.len()
+        );
+    }
+    register_embedded_font()?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create plot directory {}", dir.display()))?;
+    }
+    Ok(())
 }
 
 /// Dashed reference lines drawn over a chart's series.

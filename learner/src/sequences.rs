@@ -63,48 +63,50 @@ pub(crate) enum Network {
     Critic,
 }
 
-/// The start state of each of `chunk`'s sequences of `len` steps, in the order
-/// [`SequenceLayout::time_major`] numbers them: the stored state for k = 0, then the state
-/// after step kL − 1, recomputed.
-pub(crate) fn start_states(
+/// The start state of every sequence of `chunks` (each with its episode masks), of `len`
+/// steps, in the order [`SequenceLayout::time_major`] numbers them: for each chunk the stored
+/// state for k = 0, then the state after step kL − 1, recomputed.
+pub(crate) fn start_states<'c, 'v: 'c>(
     net: &ActorCritic,
     network: Network,
-    chunk: &ChunkView<'_>,
-    masks: &[f32],
+    chunks: impl IntoIterator<Item = (&'c ChunkView<'v>, &'c Vec<f32>)>,
     len: usize,
     device: &Device,
 ) -> candle_core::Result<Vec<f32>> {
-    let d = chunk.header.dims;
-    let (steps, rows, hidden) = (
-        d.steps as usize,
-        (d.envs * d.slots) as usize,
-        d.hidden as usize,
-    );
-    let (input, width, stored) = match network {
-        Network::Actor => (chunk.obs, d.obs_width as usize, chunk.actor_hidden),
-        Network::Critic => (
-            chunk.shared_obs,
-            d.shared_width as usize,
-            chunk.critic_hidden,
-        ),
-    };
-    let mut out = stored.to_vec();
-    let per_chunk = steps / len;
-    if per_chunk > 1 {
-        let mask = Tensor::from_slice(masks, (steps * rows, 1), device)?;
-        let x = Tensor::from_slice(
-            &input[..steps * rows * width],
-            (steps * rows, width),
-            device,
-        )?;
-        let h = Tensor::from_slice(stored, (rows, hidden), device)?;
-        let (_, states) = match network {
-            Network::Actor => net.actor_sequence(&x, &h, &mask, steps)?,
-            Network::Critic => net.critic_sequence(&x, &h, &mask, steps)?,
+    let mut out = Vec::new();
+    for (chunk, masks) in chunks {
+        let d = chunk.header.dims;
+        let (steps, rows, hidden) = (
+            d.steps as usize,
+            (d.envs * d.slots) as usize,
+            d.hidden as usize,
+        );
+        let (input, width, stored) = match network {
+            Network::Actor => (chunk.obs, d.obs_width as usize, chunk.actor_hidden),
+            Network::Critic => (
+                chunk.shared_obs,
+                d.shared_width as usize,
+                chunk.critic_hidden,
+            ),
         };
-        for s in 1..per_chunk {
-            let after = states.narrow(0, (s * len - 1) * rows, rows)?;
-            out.extend(after.flatten_all()?.to_vec1::<f32>()?);
+        out.extend_from_slice(stored);
+        let per_chunk = steps / len;
+        if per_chunk > 1 {
+            let mask = Tensor::from_slice(masks, (steps * rows, 1), device)?;
+            let x = Tensor::from_slice(
+                &input[..steps * rows * width],
+                (steps * rows, width),
+                device,
+            )?;
+            let h = Tensor::from_slice(stored, (rows, hidden), device)?;
+            let (_, states) = match network {
+                Network::Actor => net.actor_sequence(&x, &h, &mask, steps)?,
+                Network::Critic => net.critic_sequence(&x, &h, &mask, steps)?,
+            };
+            for s in 1..per_chunk {
+                let after = states.narrow(0, (s * len - 1) * rows, rows)?;
+                out.extend(after.flatten_all()?.to_vec1::<f32>()?);
+            }
         }
     }
     Ok(out)

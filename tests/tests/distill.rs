@@ -4,41 +4,15 @@
 
 mod common;
 
-use common::{relform, scratch, stdout_of};
+use common::{TINY_TRAINING, json_lines, relform, scratch, stdout_of, tiny_scenario};
 use std::path::{Path, PathBuf};
-
-/// 3 observation slots, 8 lidar rays, 100-step episodes; `agents` is set per teacher.
-const TINY_SCENARIO: &str = r#"
-max_agents = 3
-[lidar]
-rays = 8
-[formation]
-side = 2.0
-[scenario]
-episode_length = 100
-"#;
-
-/// One actor of 16 environments, 50-step chunks, 4 epochs: 800 env steps an iteration.
-const TINY_TRAINING: &str = r#"
-[rollout]
-actors = 1
-envs_per_actor = 16
-chunk_steps = 50
-[mappo]
-epochs = 4
-"#;
 
 /// Trains a teacher for `agents` agents in `slots` observation slots for `steps` env steps.
 fn teacher(dir: &Path, agents: usize, slots: usize, steps: &str) -> PathBuf {
     let name = format!("teacher-{agents}-of-{slots}");
     let scenario = dir.join(format!("{name}.toml"));
     let training = dir.join("training.toml");
-    std::fs::write(
-        &scenario,
-        format!("agents = {agents}\n{TINY_SCENARIO}")
-            .replace("max_agents = 3", &format!("max_agents = {slots}")),
-    )
-    .unwrap();
+    std::fs::write(&scenario, tiny_scenario(agents, slots)).unwrap();
     std::fs::write(&training, TINY_TRAINING).unwrap();
     let run = dir.join(&name);
     stdout_of(
@@ -64,11 +38,7 @@ fn teacher(dir: &Path, agents: usize, slots: usize, steps: &str) -> PathBuf {
 }
 
 fn kls(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("distill.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
+    json_lines(&run.join("distill.jsonl"))
 }
 
 /// `relform distill --teacher A --teacher B ...` with small rollouts.
@@ -120,7 +90,8 @@ fn distilling_two_tiny_teachers_lowers_the_kl_and_the_student_runs_the_adaptatio
     std::fs::write(
         &adaptation,
         format!(
-            "agents = 3\n{TINY_SCENARIO}\n[disconnection]\nschedule = [{{ step = 30, agent = 2 }}]\n"
+            "{}[disconnection]\nschedule = [{{ step = 30, agent = 2 }}]\n",
+            tiny_scenario(3, 3)
         ),
     )
     .unwrap();
@@ -205,11 +176,7 @@ fn teachers_that_cannot_share_one_student_are_refused_before_training() {
     assert!(twice.contains("both for 3 agents"), "{twice}");
 
     let small = dir.join("student-of-2.toml");
-    std::fs::write(
-        &small,
-        TINY_SCENARIO.replace("max_agents = 3", "agents = 2\nmax_agents = 2"),
-    )
-    .unwrap();
+    std::fs::write(&small, tiny_scenario(2, 2)).unwrap();
     let too_many = err(distill(
         &[&three_of_three],
         &run,

@@ -3,35 +3,14 @@
 
 mod common;
 
-use common::{relform, scratch, stdout_of};
+use common::{TINY_TRAINING, json_lines, relform, scratch, stdout_of, tiny_scenario};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// A small scenario: 3 agents in a triangle of side 2 m, 8 lidar rays, 100-step episodes.
-const TINY_SCENARIO: &str = r#"
-agents = 3
-[lidar]
-rays = 8
-[formation]
-side = 2.0
-[scenario]
-episode_length = 100
-"#;
-
-/// One actor of 16 environments, 50-step chunks, 4 epochs: 800 env steps an iteration.
-const TINY_TRAINING: &str = r#"
-[rollout]
-actors = 1
-envs_per_actor = 16
-chunk_steps = 50
-[mappo]
-epochs = 4
-"#;
-
 fn write_configs(dir: &Path) -> (PathBuf, PathBuf) {
     let (scenario, training) = (dir.join("scenario.toml"), dir.join("training.toml"));
-    std::fs::write(&scenario, TINY_SCENARIO).unwrap();
+    std::fs::write(&scenario, tiny_scenario(3, 3)).unwrap();
     std::fs::write(&training, TINY_TRAINING).unwrap();
     (scenario, training)
 }
@@ -51,11 +30,7 @@ fn run_files(scenario: &Path, training: &Path, run: &Path) -> Vec<std::ffi::OsSt
 }
 
 fn metrics(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap_or_default()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
+    json_lines(&run.join("metrics.jsonl"))
 }
 
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
@@ -101,22 +76,29 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
         "E/G fell from {first:.3} only to {last:.3}"
     );
 
-    let out = stdout_of(
-        &relform()
-            .args([
-                "eval",
-                "--episodes",
-                "4",
-                "--seed",
-                "7",
-                "--json",
-                "--checkpoint",
-            ])
-            .arg(&run)
-            .output()
-            .unwrap(),
-    );
-    let summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    // Four seeded episodes of a policy, without the fields that name it.
+    let eval = |checkpoint: &Path| {
+        let out = stdout_of(
+            &relform()
+                .args([
+                    "eval",
+                    "--episodes",
+                    "4",
+                    "--seed",
+                    "7",
+                    "--json",
+                    "--checkpoint",
+                ])
+                .arg(checkpoint)
+                .output()
+                .unwrap(),
+        );
+        let mut summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+        summary["controller"] = serde_json::Value::Null;
+        summary["label"] = serde_json::Value::Null;
+        summary
+    };
+    let summary = eval(&run);
     assert_eq!(summary["episodes"], 4);
     for key in [
         "mean_formation_error_normalized",
@@ -164,30 +146,9 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
             .output()
             .unwrap(),
     );
-    let eval = |checkpoint: &Path| {
-        let out = stdout_of(
-            &relform()
-                .args([
-                    "eval",
-                    "--episodes",
-                    "4",
-                    "--seed",
-                    "7",
-                    "--json",
-                    "--checkpoint",
-                ])
-                .arg(checkpoint)
-                .output()
-                .unwrap(),
-        );
-        let mut summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-        summary["controller"] = serde_json::Value::Null;
-        summary["label"] = serde_json::Value::Null;
-        summary
-    };
-    assert_eq!(eval(&tuned), eval(&run));
+    assert_eq!(eval(&tuned), summary);
     let four = dir.join("four.toml");
-    std::fs::write(&four, TINY_SCENARIO.replace("agents = 3", "agents = 4")).unwrap();
+    std::fs::write(&four, tiny_scenario(4, 4)).unwrap();
     let refused = relform()
         .args(["train", "--no-progress", "--init-from"])
         .arg(&run)

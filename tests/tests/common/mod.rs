@@ -36,3 +36,30 @@ pub fn stdout_of(out: &Output) -> String {
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
+
+/// A small scenario: `agents` agents in `slots` observation slots, regular polygon of side 2 m,
+/// 8 lidar rays, 100-step episodes.
+pub fn tiny_scenario(agents: usize, slots: usize) -> String {
+    format!(
+        "agents = {agents}\nmax_agents = {slots}\n[lidar]\nrays = 8\n[formation]\nside = 2.0\n[scenario]\nepisode_length = 100\n"
+    )
+}
+
+/// One actor of 16 environments, 50-step chunks, 4 epochs: 800 env steps an iteration.
+pub const TINY_TRAINING: &str = r#"
+[rollout]
+actors = 1
+envs_per_actor = 16
+chunk_steps = 50
+[mappo]
+epochs = 4
+"#;
+
+/// Every line of a JSON-lines file (none if it does not exist yet).
+pub fn json_lines(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
