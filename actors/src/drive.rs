@@ -11,7 +11,8 @@
 //! ```
 //!
 //! with one `neighbours` entry per other slot of the policy (N_max − 1, in the other agents'
-//! index order; `null` for a neighbour not heard, which is a masked slot, not an error), the
+//! index order; `null` for a neighbour not heard, which is a masked slot, not an error — a
+//! policy trained with `observation.neighbour_order = "packed"` moves the ones heard up), the
 //! destination, and the lidar's shortest return (`null` when nothing is within range) or the
 //! whole `scan` (one range per ray, evenly over 2π from the heading, counter-clockwise). Ranges
 //! are in m, bearings in rad in the vehicle's frame, positive to the left. `"reset": true`
@@ -29,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
 use std::net::UdpSocket;
 
+use sim::config::NeighbourOrder;
 use sim::kinematics::ActionTable;
 use sim::lidar::Lidar;
 use sim::{ObsLayout, SimConfig, World};
@@ -137,6 +139,7 @@ pub struct VehicleRuntime {
     last_decision: Option<f64>,
     held: Option<Command>,
     obs: Vec<f32>,
+    neighbour_order: NeighbourOrder,
 }
 
 impl VehicleRuntime {
@@ -178,6 +181,7 @@ impl VehicleRuntime {
             period_s,
             last_decision: None,
             held: None,
+            neighbour_order: config.observation.neighbour_order,
         })
     }
 
@@ -285,15 +289,24 @@ impl VehicleRuntime {
         };
         let destination = checked("destination".into(), &m.destination)?;
         let row = &mut self.obs[self.agent * w..(self.agent + 1) * w];
+        // A policy of packed neighbour order sees the neighbours heard first (as the simulator
+        // lays them out, `sim::config::NeighbourOrder`).
+        let packed = self.neighbour_order == NeighbourOrder::Packed;
+        let mut filled = 0;
         for (k, neighbour) in m.neighbours.iter().enumerate() {
-            let block = &mut row[layout.neighbour(k)];
+            let block = &mut row[layout.neighbour(if packed { filled } else { k })];
             match neighbour {
                 Some(rb) => {
                     let [range, c, s] = checked(format!("neighbours[{k}]"), rb)?;
                     block.copy_from_slice(&[range, c, s, 1.0]);
+                    filled += 1;
                 }
-                None => block.fill(0.0),
+                None if !packed => block.fill(0.0),
+                None => {}
             }
+        }
+        for slot in (if packed { filled } else { m.neighbours.len() })..m.neighbours.len() {
+            row[layout.neighbour(slot)].fill(0.0);
         }
         row[layout.destination()].copy_from_slice(&destination);
         row[layout.lidar()].copy_from_slice(&lidar_block);
@@ -427,5 +440,51 @@ mod tests {
             world.step(&actions, 0).unwrap();
         }
         assert!(seen_returns > 0, "the episode never came near anything");
+    }
+
+    /// A packed policy's runtime, sent messages in index order with gaps (links dropping at
+    /// random), builds the row the packed simulator builds: the same episode by index and packed
+    /// draws the same links, so the two worlds hear the same neighbours.
+    #[test]
+    fn a_packed_policys_runtime_moves_the_neighbours_heard_up() {
+        let mut by_index = SimConfig::default();
+        by_index.sensing.link_dropout = 0.4;
+        let mut packed = by_index.clone();
+        packed.observation.neighbour_order = NeighbourOrder::Packed;
+        let world_of = |c: &SimConfig| {
+            let params = Arc::new(sim::WorldParams::new(c.clone()).unwrap());
+            World::new(params, 0, 5).unwrap()
+        };
+        let (mut indexed_world, mut packed_world) = (world_of(&by_index), world_of(&packed));
+        let params = Arc::clone(packed_world.params());
+        let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
+        let mut runtime = VehicleRuntime::new(net, &packed, 0, None, Some(1)).unwrap();
+        let (mut indexed, mut packed_obs) = (
+            ObservationBuffers::for_world(&indexed_world),
+            ObservationBuffers::for_world(&packed_world),
+        );
+        let w = params.layout.width();
+        let mut gaps = 0;
+        for _ in 0..40 {
+            indexed.observe(&mut indexed_world);
+            packed_obs.observe(&mut packed_world);
+            let message = Message::observed(&indexed_world, &indexed.obs, 0);
+            let heard: Vec<bool> = message.neighbours.iter().map(Option::is_some).collect();
+            gaps += heard.windows(2).any(|p| !p[0] && p[1]) as usize;
+            runtime.observe(&message).unwrap();
+            for (k, (g, e)) in runtime.obs[..w]
+                .iter()
+                .zip(&packed_obs.obs[..w])
+                .enumerate()
+            {
+                assert!((g - e).abs() < 1e-5, "feature {k}: {g} vs {e}");
+            }
+            indexed_world.step(&[1; 4], 0).unwrap();
+            packed_world.step(&[1; 4], 0).unwrap();
+        }
+        assert!(
+            gaps > 0,
+            "no message had a neighbour missing before one heard"
+        );
     }
 }

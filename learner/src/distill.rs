@@ -14,7 +14,11 @@
 //!
 //!   L = Σ_active KL(p_teacher ‖ p_student) / #active,  KL(p ‖ q) = Σ_a p(a) (ln p(a) − ln q(a)),
 //!
-//! p = softmax(logits_teacher / τ). The student is the teachers' network shape; its GRU runs
+//! p = softmax(logits_teacher / τ). The student's scenario is the largest teacher's with
+//! packed neighbour slots (`sim::config::NeighbourOrder`), unless `--config` gives one: teachers
+//! trained for n agents saw the n − 1 neighbours in the first slots, and packed, a team that lost
+//! any agents looks the same to the student (by index, agent 1's departure would leave a gap no
+//! teacher saw). The student is the teachers' network shape; its GRU runs
 //! over sequences of `data_chunk_length` steps from the state it had when collecting (the
 //! actors run the student in both modes, in sync with each version), masks resetting it at
 //! episode starts, exactly as MAPPO's update (`sequences`). Adam and the gradient clip are
@@ -42,6 +46,7 @@ use actors::policy::{ActorCritic, HIDDEN, ValueScale, log_softmax};
 use actors::rollout::TeacherPolicy;
 use shm_schema::control::Mode;
 use shm_schema::rollout_chunk::{ChunkDims, ChunkView, EpisodeRecord, flags};
+use sim::config::NeighbourOrder;
 use sim::{ObsLayout, SimConfig};
 
 use crate::checkpoint::{self, Checkpoint, TrainerState};
@@ -175,10 +180,14 @@ pub fn run(args: &DistillArgs) -> anyhow::Result<()> {
         .context("no --teacher given")?;
     let (mut student, origin) = match &args.config {
         Some(path) => (load_config(Some(path), None)?, path.display().to_string()),
-        None => (
-            largest.config.sim.clone(),
-            format!("the largest teacher's, {}", largest.path.display()),
-        ),
+        None => {
+            let mut sim = largest.config.sim.clone();
+            sim.observation.neighbour_order = NeighbourOrder::Packed;
+            (
+                sim,
+                format!("the largest teacher's, {}", largest.path.display()),
+            )
+        }
     };
     check_teachers(&checkpoints, &student, &origin)?;
     student.agents = largest.config.sim.agents;

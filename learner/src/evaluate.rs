@@ -220,7 +220,9 @@ fn prepare(
                     spec.task().name()
                 );
             }
+            // How the policy perceives is the policy's: its leader speed and neighbour order.
             sim.scenario.leader_speed = trained.scenario.leader_speed;
+            sim.observation = trained.observation.clone();
             // The scenario's own network shape first, so a mismatch names the tensor too.
             crate::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
                 .and_then(|fresh| ckpt.load_params(&fresh.params))

@@ -30,6 +30,30 @@ pub struct SimConfig {
     pub curriculum: CurriculumConfig,
     pub disconnection: DisconnectionConfig,
     pub sensing: SensingConfig,
+    pub observation: ObservationConfig,
+}
+
+/// How an agent's observation lays out the other agents.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObservationConfig {
+    /// Which neighbour slot each other agent fills. (default: `by_index`.)
+    pub neighbour_order: NeighbourOrder,
+}
+
+/// The order of the neighbour slots of an observation.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NeighbourOrder {
+    /// Agent j always fills the same slot (the other agents in index order); one that is
+    /// absent leaves its slot zero, masked.
+    #[default]
+    ByIndex,
+    /// The neighbours heard fill the first slots, in index order, and the zero slots follow:
+    /// a team of n after disconnections looks like a team that started with n, whichever agents
+    /// left — the observations teachers trained for n agents saw (by index, without gaps), so a
+    /// student distilled from them meets what its teachers labelled (docs/RESULTS.md).
+    Packed,
 }
 
 /// One vehicle model for both settings (DESIGN.md "Kinematics"): wheelbase L > 0 is an
@@ -288,6 +312,7 @@ impl Default for SimConfig {
             curriculum: CurriculumConfig::default(),
             disconnection: DisconnectionConfig::default(),
             sensing: SensingConfig::default(),
+            observation: ObservationConfig::default(),
         }
     }
 }

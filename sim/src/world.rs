@@ -29,7 +29,7 @@ use rand_pcg::Pcg64Mcg;
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use crate::config::{CollisionResponse, SimConfig, Task};
+use crate::config::{CollisionResponse, NeighbourOrder, SimConfig, Task};
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
@@ -723,8 +723,15 @@ impl World {
                 let target = relative(leader.target(i, at), &mut self.rng);
                 row[layout.destination()].copy_from_slice(&target);
             } else {
+                let packed = p.config.observation.neighbour_order == NeighbourOrder::Packed;
+                let mut filled = 0;
                 for j in (0..slots).filter(|&j| j != i) {
-                    let block = &mut row[layout.neighbour(ObsLayout::slot_of(i, j))];
+                    let slot = if packed {
+                        filled
+                    } else {
+                        ObsLayout::slot_of(i, j)
+                    };
+                    let block = &mut row[layout.neighbour(slot)];
                     let heard = j < n
                         && self.active[j]
                         && !(sensing.link_dropout > 0.0
@@ -732,8 +739,14 @@ impl World {
                     if heard {
                         let [range, c, s] = relative(self.centres[j], &mut self.rng);
                         block.copy_from_slice(&[range, c, s, 1.0]);
-                    } else {
+                        filled += 1;
+                    } else if !packed {
                         block.fill(0.0);
+                    }
+                }
+                if packed {
+                    for slot in filled..slots - 1 {
+                        row[layout.neighbour(slot)].fill(0.0);
                     }
                 }
                 let dest = relative(self.destination, &mut self.rng);

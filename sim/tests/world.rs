@@ -282,6 +282,55 @@ fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
 }
 
 #[test]
+fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
+    // Five agents; agents 1 and 4 leave. By index, agent 0 sees agents 2 and 3 in slots 1 and 2
+    // (slot 0, agent 1's, and slot 3, agent 4's, zero); packed, in slots 0 and 1, as a team
+    // that started with three agents.
+    let with_order = |order| SimConfig {
+        agents: 5,
+        disconnection: sim::config::DisconnectionConfig {
+            schedule: vec![
+                ScheduledDisconnection { step: 0, agent: 4 },
+                ScheduledDisconnection { step: 0, agent: 1 },
+            ],
+            ..Default::default()
+        },
+        observation: sim::config::ObservationConfig {
+            neighbour_order: order,
+        },
+        ..SimConfig::default()
+    };
+    let rows = |order| {
+        let p = params(with_order(order));
+        let mut world = World::new(Arc::clone(&p), 0, 3).unwrap();
+        world.step(&[0; 5], 0).unwrap();
+        let b = observe(&mut world);
+        let w = p.layout.width();
+        let block = |k: usize| b.obs[p.layout.neighbour(k)].to_vec();
+        (b.obs[..w].to_vec(), (0..4).map(block).collect::<Vec<_>>())
+    };
+    let (by_index, by_index_blocks) = rows(sim::config::NeighbourOrder::ByIndex);
+    let (packed, packed_blocks) = rows(sim::config::NeighbourOrder::Packed);
+    let zero = vec![0.0; 4];
+    assert_eq!(by_index_blocks[0], zero);
+    assert_eq!(by_index_blocks[3], zero);
+    assert_eq!(
+        packed_blocks[0], by_index_blocks[1],
+        "agent 2 moves up to slot 0"
+    );
+    assert_eq!(packed_blocks[1], by_index_blocks[2], "agent 3 to slot 1");
+    assert_eq!(packed_blocks[2], zero);
+    assert_eq!(packed_blocks[3], zero);
+    assert_eq!(packed_blocks[0][3], 1.0);
+    let rest = ObsLayout::new(5).destination().start;
+    assert_eq!(
+        packed[rest..],
+        by_index[rest..],
+        "destination and lidar unchanged"
+    );
+}
+
+#[test]
 fn scheduled_disconnection_masks_the_agent_and_switches_the_ideal_formation() {
     let config = SimConfig {
         agents: 5,
