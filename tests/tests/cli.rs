@@ -369,6 +369,62 @@ mod eval {
         );
     }
 
+    /// The shipped student runs the adaptation experiment: two disconnections per episode, at
+    /// the built-in scenario's steps, each into the next team size; a scenario without any
+    /// disconnection is refused for it.
+    #[test]
+    fn the_shipped_student_runs_the_adaptation_experiment() {
+        let model = repo("models/adaptation-student.safetensors");
+        let out = relform()
+            .args([
+                "eval",
+                "--scenario",
+                "adaptation",
+                "--episodes",
+                "3",
+                "--json",
+            ])
+            .arg("--checkpoint")
+            .arg(&model)
+            .output()
+            .unwrap();
+        let summary: serde_json::Value = serde_json::from_str(stdout_of(&out).trim()).unwrap();
+        assert_eq!(summary["events"], 6, "{summary}");
+        let teams: Vec<(u64, f64)> = summary["by_team"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| {
+                (
+                    t["agents"].as_u64().unwrap(),
+                    t["step_mean"].as_f64().unwrap(),
+                )
+            })
+            .collect();
+        assert_eq!(teams, vec![(4, 144.0), (3, 263.0)]);
+        assert!(summary["recovery_steps_mean"].as_f64().unwrap() > 0.0);
+
+        let out = relform()
+            .args([
+                "eval",
+                "--scenario",
+                "adaptation",
+                "--episodes",
+                "1",
+                "--config",
+            ])
+            .arg(repo("configs/mpe-4-square.toml"))
+            .arg("--checkpoint")
+            .arg(&model)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains("[disconnection] schedule is empty"),
+            "{err}"
+        );
+    }
+
     /// `--plot` draws every controller's curves into one PNG.
     #[test]
     fn eval_plots_the_controllers_side_by_side() {
