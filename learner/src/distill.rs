@@ -199,7 +199,25 @@ pub fn run(args: &DistillArgs) -> anyhow::Result<()> {
             agents: c.config.sim.agents,
         })
         .collect();
-    for (field, value) in [("--batch", args.batch), ("--epochs", args.epochs)] {
+    if args.student_sampled {
+        // Agents leave one at a time, down to the smallest team: every size between needs its
+        // teacher to label the steps.
+        let sizes: Vec<usize> = teachers.iter().map(|t| t.agents).collect();
+        let (low, high) = (sizes.iter().min(), sizes.iter().max());
+        if let Some(gap) = low
+            .zip(high)
+            .and_then(|(&low, &high)| (low..=high).find(|n| !sizes.contains(n)))
+        {
+            bail!(
+                "--student-sampled: teams shrink one agent at a time through {gap} agents, and no teacher is for {gap} agents (teachers for {sizes:?})"
+            );
+        }
+    }
+    for (field, value) in [
+        ("--batch", args.batch),
+        ("--epochs", args.epochs),
+        ("--actors-per-teacher", args.actors_per_teacher),
+    ] {
         if value == 0 {
             bail!("{field} = 0: must be ≥ 1");
         }

@@ -174,6 +174,13 @@ fn teachers_that_cannot_share_one_student_are_refused_before_training() {
     );
     let twice = err(distill(&[&three_of_three, &three_of_three], &run, &[]));
     assert!(twice.contains("both for 3 agents"), "{twice}");
+    let (two_of_four, four_of_four) = (teacher(&dir, 2, 4, "1"), teacher(&dir, 4, 4, "1"));
+    let gap = err(distill(
+        &[&two_of_four, &four_of_four],
+        &run,
+        &["--student-sampled"],
+    ));
+    assert!(gap.contains("no teacher is for 3 agents"), "{gap}");
 
     let small = dir.join("student-of-2.toml");
     std::fs::write(&small, tiny_scenario(2, 2)).unwrap();

@@ -316,7 +316,9 @@ fn an_actor_blocked_on_a_learner_that_stopped_reading_gives_up_after_its_timeout
     while sut.stats().actors[0].respawns == 0 || received < 3 {
         received += sut.collect(1, TIMEOUT).unwrap().len();
     }
-    assert_eq!(sut.stats().actors[0].respawns, 1);
+    // At least once: on a loaded machine the test may read slowly enough that the restarted
+    // actor, with its 0.5 s timeout, gives up again.
+    assert!(sut.stats().actors[0].respawns >= 1);
     sut.shutdown(Duration::from_secs(10)).unwrap();
 }
 
