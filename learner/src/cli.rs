@@ -152,7 +152,7 @@ pub struct DistillArgs {
     /// runs/teachers/3 --teacher runs/teachers/4 --teacher runs/teachers/5`).
     #[arg(long, required = true)]
     pub teacher: Vec<PathBuf>,
-    /// The student's scenario (default: the largest teacher's).
+    /// The student's scenario (default: the largest teacher's, with packed neighbour slots).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Where the run writes config.toml, distill.jsonl and the student's checkpoint.
