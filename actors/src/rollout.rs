@@ -356,12 +356,17 @@ impl Collector {
 
         let actions = self.dims.actions as usize;
         let slots = self.dims.slots as usize;
+        // Per teacher: the labels softmax(logits / τ), and its own log-probabilities (τ = 1)
+        // only where it drives.
+        let teacher_drives = distiller.behaviour == Behaviour::Teacher;
         let mut own = Vec::with_capacity(distiller.teachers.len());
         let mut tempered = Vec::with_capacity(distiller.teachers.len());
         for teacher in &mut distiller.teachers {
             let (logits, h) = teacher.net.actor_sequence(&x, &teacher.h, &mask, 1)?;
             teacher.h = h.detach();
-            own.push(log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?);
+            if teacher_drives {
+                own.push(log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?);
+            }
             let scaled = (logits / distiller.temperature)?;
             tempered.push(
                 log_softmax(&scaled)?
@@ -380,7 +385,7 @@ impl Collector {
             };
             let span = env * slots * actions..(env + 1) * slots * actions;
             labels[span.clone()].copy_from_slice(&tempered[k][span.clone()]);
-            if distiller.behaviour == Behaviour::Teacher {
+            if teacher_drives {
                 behaviour[span.clone()].copy_from_slice(&own[k][span]);
             }
         }

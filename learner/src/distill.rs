@@ -52,7 +52,7 @@ use sim::{ObsLayout, SimConfig};
 use crate::checkpoint::{self, Checkpoint, TrainerState};
 use crate::cli::{ActorLaunch, DistillArgs};
 use crate::curriculum::{Curriculum, CurriculumPlan};
-use crate::mappo::MappoConfig;
+use crate::mappo::{MappoConfig, finite};
 use crate::metrics::EpisodeMetrics;
 use crate::optim::{Adam, clip_factor, gradient_norm};
 use crate::popart::ValueNormalizer;
@@ -701,10 +701,6 @@ fn converged(history: &[f64], tolerance: f64) -> bool {
 
 fn borrowed(v: &[Vec<f32>]) -> Vec<&[f32]> {
     v.iter().map(Vec::as_slice).collect()
-}
-
-fn finite(xs: &[f32]) -> bool {
-    xs.iter().all(|x| x.is_finite())
 }
 
 #[cfg(test)]

@@ -774,7 +774,7 @@ impl Half {
     }
 }
 
-fn finite(xs: &[f32]) -> bool {
+pub(crate) fn finite(xs: &[f32]) -> bool {
     xs.iter().all(|x| x.is_finite())
 }
 

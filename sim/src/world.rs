@@ -684,6 +684,7 @@ impl World {
         debug_assert_eq!(shared.len(), slots * layout.shared_width());
         debug_assert_eq!(active.len(), slots);
         let sensing = &p.config.sensing;
+        let packed = p.config.observation.neighbour_order == NeighbourOrder::Packed;
         for i in 0..slots {
             let row = &mut obs[i * w..(i + 1) * w];
             if i >= n || !self.active[i] {
@@ -723,7 +724,6 @@ impl World {
                 let target = relative(leader.target(i, at), &mut self.rng);
                 row[layout.destination()].copy_from_slice(&target);
             } else {
-                let packed = p.config.observation.neighbour_order == NeighbourOrder::Packed;
                 let mut filled = 0;
                 for j in (0..slots).filter(|&j| j != i) {
                     let slot = if packed {

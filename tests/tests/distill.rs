@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{TINY_TRAINING, json_lines, relform, scratch, stdout_of, tiny_scenario};
+use common::{TINY_TRAINING, json_lines, relform, run_files, scratch, stdout_of, tiny_scenario};
 use std::path::{Path, PathBuf};
 
 /// Trains a teacher for `agents` agents in `slots` observation slots for `steps` env steps.
@@ -25,12 +25,7 @@ fn teacher(dir: &Path, agents: usize, slots: usize, steps: &str) -> PathBuf {
                 "--total-env-steps",
                 steps,
             ])
-            .arg("--config")
-            .arg(&scenario)
-            .arg("--train-config")
-            .arg(&training)
-            .arg("--run-dir")
-            .arg(&run)
+            .args(run_files(&scenario, &training, &run))
             .output()
             .unwrap(),
     );

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{TINY_TRAINING, json_lines, relform, scratch, stdout_of, tiny_scenario};
+use common::{TINY_TRAINING, json_lines, relform, run_files, scratch, stdout_of, tiny_scenario};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -13,20 +13,6 @@ fn write_configs(dir: &Path) -> (PathBuf, PathBuf) {
     std::fs::write(&scenario, tiny_scenario(3, 3)).unwrap();
     std::fs::write(&training, TINY_TRAINING).unwrap();
     (scenario, training)
-}
-
-/// `--config SCENARIO --train-config TRAINING --run-dir RUN`.
-fn run_files(scenario: &Path, training: &Path, run: &Path) -> Vec<std::ffi::OsString> {
-    let mut args = Vec::new();
-    for (flag, path) in [
-        ("--config", scenario),
-        ("--train-config", training),
-        ("--run-dir", run),
-    ] {
-        args.push(flag.into());
-        args.push(path.as_os_str().to_owned());
-    }
-    args
 }
 
 fn metrics(run: &Path) -> Vec<serde_json::Value> {

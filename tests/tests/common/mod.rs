@@ -63,3 +63,17 @@ pub fn json_lines(path: &Path) -> Vec<serde_json::Value> {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
 }
+
+/// `--config SCENARIO --train-config TRAINING --run-dir RUN`.
+pub fn run_files(scenario: &Path, training: &Path, run: &Path) -> Vec<std::ffi::OsString> {
+    let mut args = Vec::new();
+    for (flag, path) in [
+        ("--config", scenario),
+        ("--train-config", training),
+        ("--run-dir", run),
+    ] {
+        args.push(flag.into());
+        args.push(path.as_os_str().to_owned());
+    }
+    args
+}
