@@ -177,6 +177,22 @@ pub struct RewardConfig {
     /// trained that way, the 4-agent team spread across its heading but never along it, and
     /// E/G stalled at 0.25 for 1 M env steps.)
     pub shared: bool,
+    /// Whose distance D^t to the destination r_navi = D^{t−1} − D^t measures. (default: `agent`,
+    /// the paper's eq. 4.)
+    pub navigation: NavigationTarget,
+}
+
+/// What r_navi measures the progress of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NavigationTarget {
+    /// Each agent's own distance D_i to the destination (paper eq. 4). Near the destination
+    /// this pays every agent for walking onto the destination point, and the formation
+    /// collapses there.
+    Agent,
+    /// The distance of the active agents' centroid, the point that arrives: the same progress
+    /// for every agent, and nothing to gain by leaving the formation at the end.
+    Centroid,
 }
 
 /// Collision margins δ_ij in m, one per pair of kinds of entity.
@@ -371,6 +387,7 @@ impl Default for RewardConfig {
             beta: 10.0,
             margins: CollisionMargins::default(),
             shared: true,
+            navigation: NavigationTarget::Agent,
         }
     }
 }

@@ -8,7 +8,8 @@
 //! [`World::reset`], so an episode is a function of its seed alone.
 //!
 //! Rewards (eq. 3): r_i = r_form + α·r_navi,i + β·r_avoid,i with r_form = −E(p, q)/G(q) shared by
-//! the team (eq. 4), r_navi,i = D_i^{t−1} − D_i^t (eq. 5's navigation term, per agent) and
+//! the team (eq. 4), r_navi,i = D_i^{t−1} − D_i^t (eq. 5's navigation term, per agent; or the
+//! team centroid's D^t with `reward.navigation = "centroid"`) and
 //! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles.
 //!
 //! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
@@ -29,7 +30,7 @@ use rand_pcg::Pcg64Mcg;
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use crate::config::{CollisionResponse, NeighbourOrder, SimConfig, Task};
+use crate::config::{CollisionResponse, NavigationTarget, NeighbourOrder, SimConfig, Task};
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
@@ -392,9 +393,7 @@ impl World {
     }
 
     fn begin_episode(&mut self) {
-        for i in 0..self.vehicles.len() {
-            self.distance_to_destination[i] = self.distance_to(i, self.destination);
-        }
+        self.reset_navigation_distances();
         self.update_formation_error();
         self.place_leader();
         self.episode.begin(self.seed, self.level);
@@ -456,6 +455,23 @@ impl World {
         [0.0, -w, self.destination[0], w]
     }
 
+    /// D_i^t of r_navi: agent i's own distance to the destination or the team centroid's
+    /// (`reward.navigation`).
+    fn navigation_distance(&self, i: usize) -> f32 {
+        match self.params.config.reward.navigation {
+            NavigationTarget::Agent => self.distance_to(i, self.destination),
+            NavigationTarget::Centroid => self.centroid_distance_to_destination(),
+        }
+    }
+
+    /// D^{t−1} for the next step's r_navi, from where the agents are now: at the start, and after
+    /// a disconnection, which moves the centroid without anyone moving.
+    fn reset_navigation_distances(&mut self) {
+        for i in 0..self.vehicles.len() {
+            self.distance_to_destination[i] = self.navigation_distance(i);
+        }
+    }
+
     fn distance_to(&self, i: usize, target: [f32; 2]) -> f32 {
         let c = self.centres[i];
         length(target[0] - c[0], target[1] - c[1])
@@ -514,7 +530,7 @@ impl World {
                 self.rewards[i] = RewardParts::default();
                 continue;
             }
-            let d = self.distance_to(i, self.destination);
+            let d = self.navigation_distance(i);
             let navi = self.distance_to_destination[i] - d;
             self.distance_to_destination[i] = d;
             let avoid = -(self.collisions[i] as f32);
@@ -589,6 +605,7 @@ impl World {
         self.collisions[agent] = 0;
         self.lidar_nearest[agent] = None;
         self.ideal_changed = true;
+        self.reset_navigation_distances();
     }
 
     fn count_collisions(&mut self) {
@@ -629,6 +646,14 @@ impl World {
                     self.collisions[i] += 1;
                     self.collisions[j] += 1;
                 }
+            }
+        }
+        // A crashed, frozen vehicle paid for its crash on the step it happened; it stays where it
+        // stopped (an obstacle to the others, who still pay for hitting it) without paying again
+        // on every later step it keeps touching.
+        for (count, &frozen) in self.collisions.iter_mut().zip(&self.frozen) {
+            if frozen {
+                *count = 0;
             }
         }
     }

@@ -282,6 +282,54 @@ fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
 }
 
 #[test]
+fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_disconnection() {
+    let v = |x, y| VehicleState {
+        x,
+        y,
+        theta: 0.0,
+        v: 0.0,
+        steer: 0.0,
+    };
+    let mut config = SimConfig::default();
+    config.reward.navigation = sim::config::NavigationTarget::Centroid;
+    config.disconnection.schedule = vec![ScheduledDisconnection { step: 2, agent: 3 }];
+    let mut world = World::new(params(config), 0, 1).unwrap();
+    world
+        .place(
+            &[v(0.0, 0.0), v(0.0, 2.0), v(-2.0, 0.0), v(3.0, 3.0)],
+            &[],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    let centroid_distance = |world: &World, team: &[usize]| {
+        let k = team.len() as f32;
+        let x = team.iter().map(|&i| world.centre(i)[0]).sum::<f32>() / k;
+        let y = team.iter().map(|&i| world.centre(i)[1]).sum::<f32>() / k;
+        (40.0 - x).hypot(y)
+    };
+    // Agent 2 stops while the others drive: one progress for all, the centroid's.
+    let before = centroid_distance(&world, &[0, 1, 2, 3]);
+    world.step(&[1, 1, 0, 1], 0).unwrap();
+    let progress = before - centroid_distance(&world, &[0, 1, 2, 3]);
+    assert!(progress > 0.05);
+    for i in 0..4 {
+        assert!(
+            (world.reward(i).navi - progress).abs() < 1e-5,
+            "agent {i}: {} vs {progress}",
+            world.reward(i).navi
+        );
+    }
+    // Everyone brakes to a stop; then agent 3, far ahead, leaves at step 2 and the centroid
+    // jumps back: standing still, the others gain and lose nothing.
+    world.step(&[0, 0, 0, 0], 0).unwrap();
+    world.step(&[0, 0, 0, 0], 0).unwrap();
+    assert_eq!(world.active_count(), 3);
+    for i in 0..3 {
+        assert!(world.reward(i).navi.abs() < 1e-6, "agent {i}: {}", world.reward(i).navi);
+    }
+}
+
+#[test]
 fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
     // Five agents; agents 1 and 4 leave. By index, agent 0 sees agents 2 and 3 in slots 1 and 2
     // (slot 0, agent 1's, and slot 3, agent 4's, zero); packed, in slots 0 and 1, as a team
@@ -606,6 +654,46 @@ fn freezing_stops_a_crashed_vehicle_for_the_rest_of_the_episode() {
     world.step(&[1; 4], 0).unwrap();
     assert_eq!(world.centre(1), stuck);
     assert!(!world.is_frozen(2));
+    // Still touching the obstacle, the frozen car does not pay for its crash again.
+    assert_eq!(world.collisions(1), 0);
+    assert_eq!(world.reward(1).avoid, 0.0);
+}
+
+#[test]
+fn a_vehicle_that_hits_a_frozen_one_pays_and_freezes() {
+    let mut config = SimConfig::default();
+    config.vehicle.on_collision = sim::config::CollisionResponse::Freeze;
+    let p = params(config);
+    let mut world = World::new(p, 0, 1).unwrap();
+    let v = |x, y| VehicleState {
+        x,
+        y,
+        theta: 0.0,
+        v: 0.0,
+        steer: 0.0,
+    };
+    // Agent 0 stands (action 0) on an obstacle; agent 1 drives forward (action 1) into it.
+    world
+        .place(
+            &[v(0.5, 0.0), v(0.0, 0.0), v(0.0, 3.0), v(3.0, 3.0)],
+            &[Circle {
+                centre: [0.75, 0.0],
+                radius: 0.2,
+            }],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    world.step(&[0, 1, 0, 0], 0).unwrap();
+    assert!(world.is_frozen(0) && world.collisions(0) == 1);
+    assert!(!world.is_frozen(1));
+    let mut steps = 1;
+    while !world.is_frozen(1) && steps < 20 {
+        world.step(&[0, 1, 0, 0], 0).unwrap();
+        steps += 1;
+        assert_eq!(world.collisions(0), 0, "step {steps}: the frozen car paid again");
+    }
+    assert!(world.is_frozen(1), "agent 1 never reached agent 0");
+    assert_eq!(world.collisions(1), 1);
 }
 
 mod config_errors {
