@@ -28,6 +28,7 @@ struct EpisodeLine<'a> {
     lidar: LidarLine,
     alpha: f32,
     beta: f32,
+    navigation: crate::config::NavigationTarget,
     ideal: Vec<[f64; 2]>,
     obstacles: Vec<[f32; 3]>,
     destination: [f32; 2],
@@ -119,6 +120,7 @@ impl TraceWriter {
             },
             alpha: cfg.reward.alpha,
             beta: cfg.reward.beta,
+            navigation: cfg.reward.navigation,
             ideal: ideal_points(world),
             obstacles: world
                 .obstacles()

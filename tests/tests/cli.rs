@@ -55,6 +55,7 @@ mod sim {
             "lidar",
             "alpha",
             "beta",
+            "navigation",
             "ideal",
             "obstacles",
             "destination",
@@ -64,6 +65,7 @@ mod sim {
         for key in ["wheelbase", "v_max", "steer_max", "dt", "substeps"] {
             assert!(e["kinematics"][key].is_number(), "kinematics lacks `{key}`");
         }
+        assert_eq!(e["navigation"], "agent");
         assert_eq!(e["seed"], 11);
         assert_eq!(e["level"], 2);
         assert_eq!(e["ideal"].as_array().unwrap().len(), 5);
