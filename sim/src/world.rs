@@ -182,7 +182,7 @@ pub struct World {
     active: Vec<bool>,
     frozen: Vec<bool>,
     destination: [f32; 2],
-    distance_to_destination: Vec<f32>,
+    navigation_distance_before: Vec<f32>,
     obstacles: ObstacleGrid,
     obstacle_scratch: Vec<Circle>,
     rewards: Vec<RewardParts>,
@@ -249,7 +249,7 @@ impl World {
             active: vec![true; n],
             frozen: vec![false; n],
             destination: [0.0; 2],
-            distance_to_destination: vec![0.0; n],
+            navigation_distance_before: vec![0.0; n],
             obstacles: ObstacleGrid::default(),
             obstacle_scratch: Vec::new(),
             rewards: vec![RewardParts::default(); n],
@@ -468,7 +468,7 @@ impl World {
     /// a disconnection, which moves the centroid without anyone moving.
     fn reset_navigation_distances(&mut self) {
         for i in 0..self.vehicles.len() {
-            self.distance_to_destination[i] = self.navigation_distance(i);
+            self.navigation_distance_before[i] = self.navigation_distance(i);
         }
     }
 
@@ -531,8 +531,8 @@ impl World {
                 continue;
             }
             let d = self.navigation_distance(i);
-            let navi = self.distance_to_destination[i] - d;
-            self.distance_to_destination[i] = d;
+            let navi = self.navigation_distance_before[i] - d;
+            self.navigation_distance_before[i] = d;
             let avoid = -(self.collisions[i] as f32);
             let total = match (self.leader.as_mut(), follow) {
                 (Some(leader), Some((at, team_scale))) => {
