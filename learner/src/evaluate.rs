@@ -24,7 +24,8 @@
 //! [`CONVERGED`]: the first step from the disconnection on at which it is. An event the team
 //! does not recover from before the episode ends counts with the steps it had left (a lower
 //! bound) in the mean and the 95th percentile, and as not recovered within
-//! [`RECOVERY_WINDOW`] steps.
+//! [`RECOVERY_WINDOW`] steps. Collisions from the first disconnection on are counted apart from
+//! those before it, so a collision the reorganization caused shows as one.
 
 use anyhow::{Context, bail};
 use serde::Serialize;
@@ -262,6 +263,8 @@ struct EpisodeRecord {
     pub progress: Vec<f64>,
     /// Agents present.
     pub present: Vec<usize>,
+    /// Collisions counted over the active agents.
+    pub collisions: Vec<u32>,
 }
 
 impl EpisodeRecord {
@@ -295,6 +298,12 @@ impl EpisodeRecord {
             })
             .collect()
     }
+
+    /// Whether any collision happened from the first disconnection on (none without one).
+    fn collides_after_first_event(&self) -> bool {
+        let first_event = (1..self.present.len()).find(|&t| self.present[t] < self.present[t - 1]);
+        first_event.is_some_and(|t| self.collisions[t..].iter().any(|&c| c > 0))
+    }
 }
 
 /// One disconnection and the team's recovery from it.
@@ -322,7 +331,8 @@ fn record_episode(
         t.episode(world)?;
     }
     let dt = world.params().kinematics.dt as f64;
-    let (mut formation_error, mut progress, mut present) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut formation_error, mut progress, mut present, mut collisions) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let stats = run_episode(world, prepared.controller.as_mut(), |w| {
         if let Some(t) = trace.as_deref_mut() {
             t.step(w)?;
@@ -332,6 +342,7 @@ fn record_episode(
         let navi: f64 = active.iter().map(|&i| w.reward(i).navi as f64).sum();
         progress.push(navi / active.len().max(1) as f64 / dt);
         present.push(active.len());
+        collisions.push(active.iter().map(|&i| w.collisions(i)).sum());
         Ok(())
     })?;
     Ok(EpisodeRecord {
@@ -339,6 +350,7 @@ fn record_episode(
         formation_error,
         progress,
         present,
+        collisions,
     })
 }
 
@@ -518,6 +530,9 @@ pub struct AdaptationSummary {
     /// Events after which E/G never got back under [`CONVERGED`].
     pub unrecovered_events: usize,
     pub collision_free_rate: f64,
+    /// The fraction of episodes without a collision from their first disconnection on: the
+    /// reorganizations' own collisions.
+    pub collision_free_after_events_rate: f64,
     /// E/G averaged over the second half of each episode, then over episodes.
     pub mean_formation_error_normalized: f64,
     /// The same figures per team size after the event.
@@ -592,6 +607,11 @@ impl AdaptationSummary {
             unrecovered_events: events.iter().filter(|e| !e.recovered).count(),
             collision_free_rate: records.iter().filter(|r| r.stats.collisions == 0).count() as f64
                 / n,
+            collision_free_after_events_rate: records
+                .iter()
+                .filter(|r| !r.collides_after_first_event())
+                .count() as f64
+                / n,
             mean_formation_error_normalized: records
                 .iter()
                 .map(|r| r.stats.second_half_formation_error_normalized)
@@ -605,7 +625,7 @@ impl AdaptationSummary {
 /// One row per controller and team size after a disconnection.
 fn adaptation_table(summaries: &[AdaptationSummary]) -> String {
     let mut out = String::from(
-        "| controller | into | events | recovered within 60 steps | recovery steps (mean) | (p95) | collision-free |\n|---|---|---|---|---|---|---|\n",
+        "| controller | into | events | recovered within 60 steps | recovery steps (mean) | (p95) | collision-free | after the first event |\n|---|---|---|---|---|---|---|---|\n",
     );
     for s in summaries {
         let rows = s
@@ -629,10 +649,11 @@ fn adaptation_table(summaries: &[AdaptationSummary]) -> String {
             )]);
         for (into, events, rate, mean, p95) in rows {
             out.push_str(&format!(
-                "| {} | {into} | {events} | {:.1} % | {mean:.1} | {p95:.0} | {:.1} % |\n",
+                "| {} | {into} | {events} | {:.1} % | {mean:.1} | {p95:.0} | {:.1} % | {:.1} % |\n",
                 s.label,
                 100.0 * rate,
-                100.0 * s.collision_free_rate
+                100.0 * s.collision_free_rate,
+                100.0 * s.collision_free_after_events_rate
             ));
         }
     }
@@ -835,7 +856,8 @@ mod tests {
         );
     }
 
-    /// An episode record with these E/G values and agents present at each step.
+    /// An episode record with these E/G values and agents present at each step, without
+    /// collisions.
     fn record(errors: &[f64], present: &[usize]) -> EpisodeRecord {
         EpisodeRecord {
             stats: sim::EpisodeStats {
@@ -857,7 +879,23 @@ mod tests {
             formation_error: errors.to_vec(),
             progress: Vec::new(),
             present: present.to_vec(),
+            collisions: vec![0; present.len()],
         }
+    }
+
+    #[test]
+    fn a_collision_counts_against_the_reorganization_from_the_first_disconnection_on() {
+        // The agent leaves at the start of step 1 (index 2 has 3 agents).
+        let with_collision_at = |t: usize| {
+            let mut r = record(&[0.1; 5], &[4, 4, 3, 3, 3]);
+            r.collisions[t] = 2;
+            r.collides_after_first_event()
+        };
+        assert!(!with_collision_at(1), "before the event: forming, not reorganizing");
+        assert!(with_collision_at(2) && with_collision_at(4));
+        let mut no_event = record(&[0.1; 3], &[4, 4, 4]);
+        no_event.collisions[2] = 1;
+        assert!(!no_event.collides_after_first_event());
     }
 
     #[test]

@@ -121,6 +121,7 @@ fn distilling_two_tiny_teachers_lowers_the_kl_and_the_student_runs_the_adaptatio
         "recovery_steps_mean",
         "recovery_steps_p95",
         "collision_free_rate",
+        "collision_free_after_events_rate",
     ] {
         assert!(summary[key].is_number(), "{key} in {summary}");
     }
