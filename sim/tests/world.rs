@@ -14,6 +14,17 @@ fn params(config: SimConfig) -> Arc<WorldParams> {
     Arc::new(WorldParams::new(config).expect("valid configuration"))
 }
 
+/// A vehicle standing at (x, y), heading along +x.
+fn at_rest(x: f32, y: f32) -> VehicleState {
+    VehicleState {
+        x,
+        y,
+        theta: 0.0,
+        v: 0.0,
+        steer: 0.0,
+    }
+}
+
 fn observe(world: &mut World) -> ObservationBuffers {
     let mut b = ObservationBuffers::for_world(world);
     b.observe(world);
@@ -210,13 +221,7 @@ fn rewards_follow_equations_three_to_five() {
     let (alpha, beta) = (config.reward.alpha, config.reward.beta);
     let p = params(config);
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
-    let v = |x, y| VehicleState {
-        x,
-        y,
-        theta: 0.0,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = at_rest;
     // Agents 0 and 1 overlap; the others stand apart. All drive forward (action 1) for one step.
     world
         .place(
@@ -249,13 +254,7 @@ fn rewards_follow_equations_three_to_five() {
 
 #[test]
 fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
-    let v = |x, y| VehicleState {
-        x,
-        y,
-        theta: 0.0,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = at_rest;
     for shared in [true, false] {
         let mut config = SimConfig::default();
         config.reward.shared = shared;
@@ -283,13 +282,7 @@ fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
 
 #[test]
 fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_disconnection() {
-    let v = |x, y| VehicleState {
-        x,
-        y,
-        theta: 0.0,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = at_rest;
     let mut config = SimConfig::default();
     config.reward.navigation = sim::config::NavigationTarget::Centroid;
     config.disconnection.schedule = vec![ScheduledDisconnection { step: 2, agent: 3 }];
@@ -625,19 +618,17 @@ fn obstacles_follow_the_curriculum_density_and_keep_clear_of_spawn_and_goal() {
     }
 }
 
-#[test]
-fn freezing_stops_a_crashed_vehicle_for_the_rest_of_the_episode() {
+/// The default world, in which a crashed vehicle freezes.
+fn freezing_world() -> World {
     let mut config = SimConfig::default();
     config.vehicle.on_collision = sim::config::CollisionResponse::Freeze;
-    let p = params(config);
-    let mut world = World::new(p, 0, 1).unwrap();
-    let v = |x, y| VehicleState {
-        x,
-        y,
-        theta: 0.0,
-        v: 0.0,
-        steer: 0.0,
-    };
+    World::new(params(config), 0, 1).unwrap()
+}
+
+#[test]
+fn freezing_stops_a_crashed_vehicle_for_the_rest_of_the_episode() {
+    let mut world = freezing_world();
+    let v = at_rest;
     world
         .place(
             &[v(0.0, 0.0), v(0.5, 0.0), v(0.0, 3.0), v(3.0, 3.0)],
@@ -661,17 +652,8 @@ fn freezing_stops_a_crashed_vehicle_for_the_rest_of_the_episode() {
 
 #[test]
 fn a_vehicle_that_hits_a_frozen_one_pays_and_freezes() {
-    let mut config = SimConfig::default();
-    config.vehicle.on_collision = sim::config::CollisionResponse::Freeze;
-    let p = params(config);
-    let mut world = World::new(p, 0, 1).unwrap();
-    let v = |x, y| VehicleState {
-        x,
-        y,
-        theta: 0.0,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let mut world = freezing_world();
+    let v = at_rest;
     // Agent 0 stands (action 0) on an obstacle; agent 1 drives forward (action 1) into it.
     world
         .place(
