@@ -891,7 +891,10 @@ mod tests {
             r.collisions[t] = 2;
             r.collides_after_first_event()
         };
-        assert!(!with_collision_at(1), "before the event: forming, not reorganizing");
+        assert!(
+            !with_collision_at(1),
+            "before the event: forming, not reorganizing"
+        );
         assert!(with_collision_at(2) && with_collision_at(4));
         let mut no_event = record(&[0.1; 3], &[4, 4, 4]);
         no_event.collisions[2] = 1;

@@ -318,7 +318,11 @@ fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_di
     world.step(&[0, 0, 0, 0], 0).unwrap();
     assert_eq!(world.active_count(), 3);
     for i in 0..3 {
-        assert!(world.reward(i).navi.abs() < 1e-6, "agent {i}: {}", world.reward(i).navi);
+        assert!(
+            world.reward(i).navi.abs() < 1e-6,
+            "agent {i}: {}",
+            world.reward(i).navi
+        );
     }
 }
 
@@ -672,7 +676,11 @@ fn a_vehicle_that_hits_a_frozen_one_pays_and_freezes() {
     while !world.is_frozen(1) && steps < 20 {
         world.step(&[0, 1, 0, 0], 0).unwrap();
         steps += 1;
-        assert_eq!(world.collisions(0), 0, "step {steps}: the frozen car paid again");
+        assert_eq!(
+            world.collisions(0),
+            0,
+            "step {steps}: the frozen car paid again"
+        );
     }
     assert!(world.is_frozen(1), "agent 1 never reached agent 0");
     assert_eq!(world.collisions(1), 1);
