@@ -13,7 +13,7 @@ cd "$(dirname "$0")/.."
 
 out="${OUT:-runs/teachers}"
 seed="${SEED:-0}"
-declare -A budget=([3]="${STEPS_3:-2M}" [4]="${STEPS_4:-6M}" [5]="${STEPS_5:-5M}")
+declare -A budget=([3]="${STEPS_3:-2M}" [4]="${STEPS_4:-2M}" [5]="${STEPS_5:-4M}")
 declare -A shape=([3]=triangle [4]=square [5]=pentagon)
 
 cargo build --release --quiet -p learner
