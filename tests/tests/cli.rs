@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{relform, repo, scratch, stdout_of};
+use common::{adaptation_eval, relform, repo, scratch, stdout_of};
 use std::path::{Path, PathBuf};
 
 /// The JSON objects a successful command printed, one per line.
@@ -377,19 +377,7 @@ mod eval {
     #[test]
     fn the_shipped_student_runs_the_adaptation_experiment() {
         let model = repo("models/adaptation-student.safetensors");
-        let out = relform()
-            .args([
-                "eval",
-                "--scenario",
-                "adaptation",
-                "--episodes",
-                "3",
-                "--json",
-            ])
-            .arg("--checkpoint")
-            .arg(&model)
-            .output()
-            .unwrap();
+        let out = adaptation_eval(&model, 3).arg("--json").output().unwrap();
         let summary: serde_json::Value = serde_json::from_str(stdout_of(&out).trim()).unwrap();
         assert_eq!(summary["events"], 6, "{summary}");
         let teams: Vec<(u64, f64)> = summary["by_team"]
@@ -406,18 +394,9 @@ mod eval {
         assert_eq!(teams, vec![(4, 144.0), (3, 263.0)]);
         assert!(summary["recovery_steps_mean"].as_f64().unwrap() > 0.0);
 
-        let out = relform()
-            .args([
-                "eval",
-                "--scenario",
-                "adaptation",
-                "--episodes",
-                "1",
-                "--config",
-            ])
+        let out = adaptation_eval(&model, 1)
+            .arg("--config")
             .arg(repo("configs/mpe-4-square.toml"))
-            .arg("--checkpoint")
-            .arg(&model)
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);

@@ -4,7 +4,10 @@
 
 mod common;
 
-use common::{TINY_TRAINING, json_lines, relform, run_files, scratch, stdout_of, tiny_scenario};
+use common::{
+    TINY_TRAINING, adaptation_eval, json_lines, relform, run_files, scratch, stdout_of,
+    tiny_scenario,
+};
 use std::path::{Path, PathBuf};
 
 /// Trains a teacher for `agents` agents in `slots` observation slots for `steps` env steps.
@@ -92,17 +95,8 @@ fn distilling_two_tiny_teachers_lowers_the_kl_and_the_student_runs_the_adaptatio
     .unwrap();
     let plot = dir.join("adaptation.png");
     let out = stdout_of(
-        &relform()
-            .args([
-                "eval",
-                "--scenario",
-                "adaptation",
-                "--episodes",
-                "3",
-                "--json",
-            ])
-            .arg("--checkpoint")
-            .arg(&student)
+        &adaptation_eval(&student, 3)
+            .arg("--json")
             .arg("--config")
             .arg(&adaptation)
             .arg("--plot")

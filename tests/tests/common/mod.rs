@@ -14,6 +14,18 @@ pub fn relform() -> Command {
     Command::new(RELFORM)
 }
 
+/// `relform eval --scenario adaptation` of this policy over `episodes` episodes; callers add
+/// `--json`, `--config`, `--plot`.
+pub fn adaptation_eval(checkpoint: &Path, episodes: usize) -> Command {
+    let mut command = relform();
+    command
+        .args(["eval", "--scenario", "adaptation", "--episodes"])
+        .arg(episodes.to_string())
+        .arg("--checkpoint")
+        .arg(checkpoint);
+    command
+}
+
 /// A fresh directory for one test, emptied if a previous run left it.
 pub fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("relform-test-{}-{name}", std::process::id()));
