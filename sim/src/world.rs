@@ -455,20 +455,26 @@ impl World {
         [0.0, -w, self.destination[0], w]
     }
 
-    /// D_i^t of r_navi: agent i's own distance to the destination or the team centroid's
-    /// (`reward.navigation`).
-    fn navigation_distance(&self, i: usize) -> f32 {
+    /// The D^t every agent's r_navi shares, measured once per step: the team centroid's
+    /// distance to the destination with `reward.navigation = "centroid"`, none otherwise.
+    fn shared_navigation_distance(&self) -> Option<f32> {
         match self.params.config.reward.navigation {
-            NavigationTarget::Agent => self.distance_to(i, self.destination),
-            NavigationTarget::Centroid => self.centroid_distance_to_destination(),
+            NavigationTarget::Agent => None,
+            NavigationTarget::Centroid => Some(self.centroid_distance_to_destination()),
         }
+    }
+
+    /// D_i^t of r_navi: the shared distance if there is one, else agent i's own.
+    fn navigation_distance(&self, i: usize, shared: Option<f32>) -> f32 {
+        shared.unwrap_or_else(|| self.distance_to(i, self.destination))
     }
 
     /// D^{t−1} for the next step's r_navi, from where the agents are now: at the start, and after
     /// a disconnection, which moves the centroid without anyone moving.
     fn reset_navigation_distances(&mut self) {
+        let shared = self.shared_navigation_distance();
         for i in 0..self.vehicles.len() {
-            self.navigation_distance_before[i] = self.navigation_distance(i);
+            self.navigation_distance_before[i] = self.navigation_distance(i, shared);
         }
     }
 
@@ -520,6 +526,7 @@ impl World {
         self.update_formation_error();
         let r_form = -(self.formation_error / self.formation_scale) as f32;
         let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
+        let shared_navigation = self.shared_navigation_distance();
         // Leader-follower: where the leader will be, and G(q) of the whole team.
         let follow = self.leader.as_ref().map(|l| {
             let at = l.at(self.t + 1, cfg.vehicle.dt, cfg.scenario.leader_speed);
@@ -530,7 +537,7 @@ impl World {
                 self.rewards[i] = RewardParts::default();
                 continue;
             }
-            let d = self.navigation_distance(i);
+            let d = self.navigation_distance(i, shared_navigation);
             let navi = self.navigation_distance_before[i] - d;
             self.navigation_distance_before[i] = d;
             let avoid = -(self.collisions[i] as f32);
