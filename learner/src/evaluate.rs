@@ -278,11 +278,15 @@ impl EpisodeRecord {
         }
     }
 
+    /// The indices at which the team is smaller than at the one before: its disconnections.
+    fn disconnections(&self) -> impl Iterator<Item = usize> + '_ {
+        (1..self.present.len()).filter(|&t| self.present[t] < self.present[t - 1])
+    }
+
     /// Every disconnection of the episode and the recovery from it (module docs).
     fn recoveries(&self) -> Vec<Recovery> {
         let last = self.formation_error.len();
-        (1..self.present.len())
-            .filter(|&t| self.present[t] < self.present[t - 1])
+        self.disconnections()
             .map(|t| {
                 // Index t is the state after decision step t − 1, the step that began with
                 // the disconnection; k more indices are k + 1 decision steps of the new team.
@@ -301,8 +305,9 @@ impl EpisodeRecord {
 
     /// Whether any collision happened from the first disconnection on (none without one).
     fn collides_after_first_event(&self) -> bool {
-        let first_event = (1..self.present.len()).find(|&t| self.present[t] < self.present[t - 1]);
-        first_event.is_some_and(|t| self.collisions[t..].iter().any(|&c| c > 0))
+        self.disconnections()
+            .next()
+            .is_some_and(|t| self.collisions[t..].iter().any(|&c| c > 0))
     }
 }
 
