@@ -69,6 +69,11 @@ pub struct MappoConfig {
     /// parameter sharing, the reference's default; the paper separates them for asymmetric
     /// formations.)
     pub per_agent_policies: bool,
+    /// The run's first this many iterations train only the critic; the actor stays as it
+    /// started. For fine-tuning from a checkpoint whose critic is untrained (a distilled
+    /// student's: `distill`): PPO's advantages from a random critic would first steer the
+    /// policy by noise. (default 0: ours, training from scratch needs none.)
+    pub critic_warmup_iterations: u64,
 }
 
 impl Default for MappoConfig {
@@ -93,6 +98,7 @@ impl Default for MappoConfig {
             value_normalization: ValueNormalization::PopArt,
             normalizer_beta: 0.99999,
             per_agent_policies: false,
+            critic_warmup_iterations: 0,
         }
     }
 }
@@ -273,7 +279,8 @@ impl Mappo {
         })
     }
 
-    /// One MAPPO update on a batch of chunks; `iteration` names it in errors.
+    /// One MAPPO update on a batch of chunks; `iteration` (the run's, from 1) names it in errors
+    /// and decides the critic's warm-up.
     pub fn update(
         &mut self,
         chunks: &[ChunkView<'_>],
@@ -526,8 +533,15 @@ impl Mappo {
             ..
         } = self;
         let (config, net) = (&*config, &*net);
+        let critic_only = iteration <= config.critic_warmup_iterations;
         let (actor, critic) = rayon::join(
-            || Half::Actor.step(config, net, actor_adam, actor_vars, mb, iteration),
+            || {
+                if critic_only {
+                    Ok(Default::default())
+                } else {
+                    Half::Actor.step(config, net, actor_adam, actor_vars, mb, iteration)
+                }
+            },
             || Half::Critic.step(config, net, critic_adam, critic_vars, mb, iteration),
         );
         let halves = [actor?, critic?];
@@ -1000,6 +1014,41 @@ mod tests {
         assert_eq!(split.actor_adam.steps(), 6);
         // Before any step the first minibatch's ratio is 1: no clipping, a tiny KL.
         assert!(a.approx_kl.abs() < 0.05 && b.approx_kl.abs() < 0.05);
+    }
+
+    #[test]
+    fn the_warm_up_trains_the_critic_alone_then_both() {
+        let (mut mappo, mut collector) = setup(20, false);
+        mappo.config.critic_warmup_iterations = 1;
+        let chunks = Chunks::collect(&mut collector, 1);
+        let params = |m: &Mappo| {
+            let (mut actor, mut critic) = (Vec::new(), Vec::new());
+            for (name, var) in m.net.params.names().iter().zip(m.net.params.vars()) {
+                let values = var.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                if name.starts_with(CRITIC_PREFIX) {
+                    critic.extend(values);
+                } else {
+                    actor.extend(values);
+                }
+            }
+            (actor, critic)
+        };
+        let mut rng = Pcg64Mcg::seed_from_u64(1);
+        let (actor_0, critic_0) = params(&mappo);
+        mappo.update(&chunks.views(), &mut rng, 1).unwrap();
+        let (actor_1, critic_1) = params(&mappo);
+        assert_eq!(
+            actor_0, actor_1,
+            "iteration 1 is the warm-up: the actor stays"
+        );
+        assert_ne!(critic_0, critic_1, "the critic trains during the warm-up");
+        assert_eq!(mappo.actor_adam.steps(), 0);
+        mappo.update(&chunks.views(), &mut rng, 2).unwrap();
+        assert_ne!(
+            actor_1,
+            params(&mappo).0,
+            "after the warm-up the actor trains"
+        );
     }
 
     #[test]
