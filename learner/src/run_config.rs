@@ -143,3 +143,22 @@ impl RunConfig {
         Ok(config)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_shipped_training_file_is_valid() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/train");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let file = TrainFile::from_file(&path).unwrap_or_else(|e| panic!("{e:#}"));
+            file.rollout.validate().unwrap();
+            file.mappo.validate(file.rollout.chunk_steps).unwrap();
+            seen += 1;
+        }
+        assert!(seen >= 1, "configs/train holds the training files");
+    }
+}
