@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Teachers of the adaptation student (issue 6, paper §III-B): one MAPPO run per team size n = 3,
 # 4, 5 (triangle, square, pentagon of side 4 m, level 0), each in the 5-slot observation layout
-# of configs/teacher-*.toml, so every teacher and the student share one input layout. A run that
-# already has a checkpoint is resumed up to its budget instead of started again.
+# of configs/teacher-*.toml, so every teacher and the student share one input layout, trained
+# with four minibatches per PPO epoch (configs/train/4-minibatches.toml: docs/RESULTS.md). A run
+# that already has a checkpoint is resumed up to its budget instead of started again.
 #
 #   scripts/train-teachers.sh                      # runs/teachers/{3,4,5}
 #   STEPS_5=8M OUT=runs/teachers scripts/train-teachers.sh
@@ -13,7 +14,7 @@ cd "$(dirname "$0")/.."
 
 out="${OUT:-runs/teachers}"
 seed="${SEED:-0}"
-declare -A budget=([3]="${STEPS_3:-2M}" [4]="${STEPS_4:-2M}" [5]="${STEPS_5:-4M}")
+declare -A budget=([3]="${STEPS_3:-2M}" [4]="${STEPS_4:-2M}" [5]="${STEPS_5:-2M}")
 declare -A shape=([3]=triangle [4]=square [5]=pentagon)
 
 cargo build --release --quiet -p learner
@@ -24,7 +25,8 @@ for n in 3 4 5; do
   if [[ -f "$run/checkpoint.safetensors" ]]; then
     "$relform" train --resume "$run" --total-env-steps "${budget[$n]}" --no-progress
   else
-    "$relform" train --config "configs/teacher-$n-${shape[$n]}.toml" --curriculum 0:100M \
+    "$relform" train --config "configs/teacher-$n-${shape[$n]}.toml" \
+      --train-config configs/train/4-minibatches.toml --curriculum 0:100M \
       --total-env-steps "${budget[$n]}" --seed "$seed" --run-dir "$run" --no-progress
   fi
   "$relform" eval --checkpoint "$run" --episodes 40 --seed 1000 --json > "$run/eval.json"
