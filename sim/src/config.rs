@@ -180,6 +180,12 @@ pub struct RewardConfig {
     /// Whose distance D^t to the destination r_navi = D^{t−1} − D^t measures. (default: `agent`,
     /// the paper's eq. 4.)
     pub navigation: NavigationTarget,
+    /// The speed, m/s, up to which progress is paid: the reward's navigation term becomes
+    /// α·min(r_navi, v_cruise·Δt), so a team already at cruise speed gains nothing by driving
+    /// faster and spends what it has on the formation. r_navi itself, the progress that the
+    /// statistics report, is not capped. (default: none, the paper's uncapped eq. 3; our
+    /// addition.)
+    pub cruise_speed: Option<f32>,
 }
 
 /// What r_navi measures the progress of.
@@ -388,6 +394,7 @@ impl Default for RewardConfig {
             margins: CollisionMargins::default(),
             shared: true,
             navigation: NavigationTarget::Agent,
+            cruise_speed: None,
         }
     }
 }
@@ -605,6 +612,9 @@ impl SimConfig {
             "must be finite",
         )?;
         check(r.beta.is_finite(), "reward.beta", r.beta, "must be finite")?;
+        if let Some(v) = r.cruise_speed {
+            positive("reward.cruise_speed", v)?;
+        }
         non_negative("reward.margins.agent_agent", r.margins.agent_agent)?;
         non_negative("reward.margins.agent_obstacle", r.margins.agent_obstacle)?;
 

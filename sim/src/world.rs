@@ -10,7 +10,8 @@
 //! Rewards (eq. 3): r_i = r_form + α·r_navi,i + β·r_avoid,i with r_form = −E(p, q)/G(q) shared by
 //! the team (eq. 4), r_navi,i = D_i^{t−1} − D_i^t (eq. 5's navigation term, per agent; or the
 //! team centroid's D^t with `reward.navigation = "centroid"`) and
-//! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles.
+//! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles. With
+//! `reward.cruise_speed` v_c, the navigation term is paid up to cruise: α·min(r_navi,i, v_c·Δt).
 //!
 //! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
 //! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
@@ -154,8 +155,9 @@ pub struct RewardParts {
     pub navi: f32,
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
-    /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task, the
-    /// tracking reward in the leader-follower task (module docs).
+    /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
+    /// paid up to `reward.cruise_speed`), the tracking reward in the leader-follower task (module
+    /// docs).
     pub total: f32,
 }
 
@@ -526,6 +528,10 @@ impl World {
         self.update_formation_error();
         let r_form = -(self.formation_error / self.formation_scale) as f32;
         let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
+        let paid_progress = cfg
+            .reward
+            .cruise_speed
+            .map_or(f32::INFINITY, |v| v * cfg.vehicle.dt);
         let shared_navigation = self.shared_navigation_distance();
         // Leader-follower: where the leader will be, and G(q) of the whole team.
         let follow = self.leader.as_ref().map(|l| {
@@ -550,7 +556,7 @@ impl World {
                     leader.distance_to_target[i] = d_target;
                     -d_target * d_target / team_scale + alpha * follow + beta * avoid
                 }
-                _ => r_form + alpha * navi + beta * avoid,
+                _ => r_form + alpha * navi.min(paid_progress) + beta * avoid,
             };
             self.rewards[i] = RewardParts {
                 form: r_form,

@@ -327,6 +327,53 @@ fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_di
 }
 
 #[test]
+fn cruise_speed_caps_the_paid_progress_but_not_the_reported_one() {
+    // Four agents abreast, 3 m apart (no collisions), driving at v_max = 1 m/s along +x toward
+    // the destination: about 0.1 m of progress per 0.1 s step each.
+    let drive_one_step = |cruise_speed: Option<f32>| {
+        let mut config = SimConfig::default();
+        config.reward.cruise_speed = cruise_speed;
+        let mut world = World::new(params(config), 0, 1).unwrap();
+        world
+            .place(
+                &[
+                    at_rest(0.0, -4.5),
+                    at_rest(0.0, -1.5),
+                    at_rest(0.0, 1.5),
+                    at_rest(0.0, 4.5),
+                ],
+                &[],
+                [40.0, 0.0],
+            )
+            .unwrap();
+        world.step(&[1, 1, 1, 1], 0).unwrap();
+        (0..4).map(|i| world.reward(i)).collect::<Vec<_>>()
+    };
+    let uncapped = drive_one_step(None);
+    let defaults = SimConfig::default().reward;
+    let (alpha, beta) = (defaults.alpha, defaults.beta);
+    for (cruise, paid) in [(0.4, 0.04), (5.0, f32::INFINITY)] {
+        let capped = drive_one_step(Some(cruise));
+        for (i, (c, u)) in capped.iter().zip(&uncapped).enumerate() {
+            assert!(u.navi > 0.05, "agent {i} drives: {}", u.navi);
+            assert_eq!(
+                (c.navi, c.form, c.avoid),
+                (u.navi, u.form, u.avoid),
+                "agent {i}"
+            );
+            let expected = u.form + alpha * u.navi.min(paid) + beta * u.avoid;
+            assert!(
+                (c.total - expected).abs() < 1e-6,
+                "agent {i}, cruise {cruise} m/s: total {} vs {expected}",
+                c.total
+            );
+        }
+    }
+    // At 0.4 m/s the paid progress is 0.04 m a step, well under the 0.1 m driven.
+    assert!(drive_one_step(Some(0.4))[0].total < uncapped[0].total - alpha * 0.05);
+}
+
+#[test]
 fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
     // Five agents; agents 1 and 4 leave. By index, agent 0 sees agents 2 and 3 in slots 1 and 2
     // (slot 0, agent 1's, and slot 3, agent 4's, zero); packed, in slots 0 and 1, as a team
@@ -737,6 +784,15 @@ mod config_errors {
         let e = error_of("agents = 2\n[disconnection]\nrandom_rate = 0.01\n");
         assert!(
             e.contains("disconnection.min_agents") && e.contains("1..=2"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_cruise_speed_that_is_not_positive_is_named_with_its_value() {
+        let e = error_of("[reward]\ncruise_speed = -0.6\n");
+        assert!(
+            e.contains("reward.cruise_speed") && e.contains("-0.6"),
             "{e}"
         );
     }
