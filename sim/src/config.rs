@@ -180,10 +180,12 @@ pub struct RewardConfig {
     /// Whose distance D^t to the destination r_navi = D^{t−1} − D^t measures. (default: `agent`,
     /// the paper's eq. 4.)
     pub navigation: NavigationTarget,
-    /// The speed, m/s, up to which progress is paid: the reward's navigation term becomes
-    /// α·min(r_navi, v_cruise·Δt), so a team already at cruise speed gains nothing by driving
-    /// faster and spends what it has on the formation. r_navi itself, the progress that the
-    /// statistics report, is not capped. (default: none, the paper's uncapped eq. 3; our
+    /// The speed v_c, m/s, at which progress pays most: the reward's navigation term becomes
+    /// α·p with p = r_navi up to v_c·Δt and 2·v_c·Δt − r_navi beyond it, so driving faster than
+    /// cruise costs as much as driving as much slower, and the team keeps the headroom below
+    /// v_max that a lagging agent needs to catch up. (A cap alone, paying nothing beyond
+    /// cruise, left the pentagon at 0.72 m/s: docs/RESULTS.md.) r_navi itself, the progress
+    /// that the statistics report, is unchanged. (default: none, the paper's eq. 3; our
     /// addition.)
     pub cruise_speed: Option<f32>,
 }

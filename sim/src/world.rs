@@ -11,7 +11,8 @@
 //! the team (eq. 4), r_navi,i = D_i^{t−1} − D_i^t (eq. 5's navigation term, per agent; or the
 //! team centroid's D^t with `reward.navigation = "centroid"`) and
 //! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles. With
-//! `reward.cruise_speed` v_c, the navigation term is paid up to cruise: α·min(r_navi,i, v_c·Δt).
+//! `reward.cruise_speed` v_c the navigation term pays most at cruise speed: α·p(r_navi,i) with
+//! p(x) = x up to x = v_c·Δt and 2·v_c·Δt − x beyond it.
 //!
 //! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
 //! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
@@ -156,9 +157,19 @@ pub struct RewardParts {
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
     /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
-    /// paid up to `reward.cruise_speed`), the tracking reward in the leader-follower task (module
+    /// paid most at `reward.cruise_speed`), the tracking reward in the leader-follower task (module
     /// docs).
     pub total: f32,
+}
+
+/// The progress the navigation term pays for (`reward.cruise_speed`): r_navi up to one step at
+/// cruise speed, then as much less as it exceeds it, so the pay peaks at cruise speed.
+fn paid_progress(navi: f32, cruise_step: f32) -> f32 {
+    if navi <= cruise_step {
+        navi
+    } else {
+        2.0 * cruise_step - navi
+    }
 }
 
 /// How a step ended the episode, if it did.
@@ -528,7 +539,7 @@ impl World {
         self.update_formation_error();
         let r_form = -(self.formation_error / self.formation_scale) as f32;
         let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
-        let paid_progress = cfg
+        let cruise_step = cfg
             .reward
             .cruise_speed
             .map_or(f32::INFINITY, |v| v * cfg.vehicle.dt);
@@ -556,7 +567,7 @@ impl World {
                     leader.distance_to_target[i] = d_target;
                     -d_target * d_target / team_scale + alpha * follow + beta * avoid
                 }
-                _ => r_form + alpha * navi.min(paid_progress) + beta * avoid,
+                _ => r_form + alpha * paid_progress(navi, cruise_step) + beta * avoid,
             };
             self.rewards[i] = RewardParts {
                 form: r_form,

@@ -327,7 +327,7 @@ fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_di
 }
 
 #[test]
-fn cruise_speed_caps_the_paid_progress_but_not_the_reported_one() {
+fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
     // Four agents abreast, 3 m apart (no collisions), driving at v_max = 1 m/s along +x toward
     // the destination: about 0.1 m of progress per 0.1 s step each.
     let drive_one_step = |cruise_speed: Option<f32>| {
@@ -349,19 +349,26 @@ fn cruise_speed_caps_the_paid_progress_but_not_the_reported_one() {
         world.step(&[1, 1, 1, 1], 0).unwrap();
         (0..4).map(|i| world.reward(i)).collect::<Vec<_>>()
     };
-    let uncapped = drive_one_step(None);
+    let without_cruise = drive_one_step(None);
     let defaults = SimConfig::default().reward;
     let (alpha, beta) = (defaults.alpha, defaults.beta);
-    for (cruise, paid) in [(0.4, 0.04), (5.0, f32::INFINITY)] {
-        let capped = drive_one_step(Some(cruise));
-        for (i, (c, u)) in capped.iter().zip(&uncapped).enumerate() {
-            assert!(u.navi > 0.05, "agent {i} drives: {}", u.navi);
+    // Cruise at 0.4 m/s, 0.04 m a step: the 0.06 m beyond it are taken back, so the step pays
+    // 0.04 − 0.06. Cruise at 5 m/s, beyond v_max: all of the progress is paid.
+    for (cruise, beyond_cruise) in [(0.4, true), (5.0, false)] {
+        let with_cruise = drive_one_step(Some(cruise));
+        for (i, (c, u)) in with_cruise.iter().zip(&without_cruise).enumerate() {
+            assert!(u.navi > 0.09, "agent {i} drives: {}", u.navi);
             assert_eq!(
                 (c.navi, c.form, c.avoid),
                 (u.navi, u.form, u.avoid),
                 "agent {i}"
             );
-            let expected = u.form + alpha * u.navi.min(paid) + beta * u.avoid;
+            let paid = if beyond_cruise {
+                0.04 - (u.navi - 0.04)
+            } else {
+                u.navi
+            };
+            let expected = u.form + alpha * paid + beta * u.avoid;
             assert!(
                 (c.total - expected).abs() < 1e-6,
                 "agent {i}, cruise {cruise} m/s: total {} vs {expected}",
@@ -369,8 +376,6 @@ fn cruise_speed_caps_the_paid_progress_but_not_the_reported_one() {
             );
         }
     }
-    // At 0.4 m/s the paid progress is 0.04 m a step, well under the 0.1 m driven.
-    assert!(drive_one_step(Some(0.4))[0].total < uncapped[0].total - alpha * 0.05);
 }
 
 #[test]
