@@ -616,6 +616,12 @@ impl SimConfig {
         check(r.beta.is_finite(), "reward.beta", r.beta, "must be finite")?;
         if let Some(v) = r.cruise_speed {
             positive("reward.cruise_speed", v)?;
+            check(
+                c.scenario.task == Task::Formation,
+                "reward.cruise_speed",
+                v,
+                "pays the formation task's progress; scenario.task = \"leader_follower\" pays for tracking its slot instead",
+            )?;
         }
         non_negative("reward.margins.agent_agent", r.margins.agent_agent)?;
         non_negative("reward.margins.agent_obstacle", r.margins.agent_obstacle)?;

@@ -157,8 +157,8 @@ pub struct RewardParts {
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
     /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
-    /// paid most at `reward.cruise_speed`), the tracking reward in the leader-follower task (module
-    /// docs).
+    /// paid most at `reward.cruise_speed`), the tracking reward in the leader-follower task
+    /// (module docs).
     pub total: f32,
 }
 

@@ -803,6 +803,15 @@ mod config_errors {
     }
 
     #[test]
+    fn a_cruise_speed_in_the_leader_follower_task_is_refused() {
+        let e = error_of("[reward]\ncruise_speed = 0.6\n[scenario]\ntask = \"leader_follower\"\n");
+        assert!(
+            e.contains("reward.cruise_speed") && e.contains("leader_follower"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn a_level_beyond_the_curriculum_is_refused() {
         let e = error_of("[scenario]\nlevel = 7\n");
         assert!(e.contains("scenario.level") && e.contains('7'), "{e}");
