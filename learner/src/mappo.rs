@@ -1021,18 +1021,12 @@ mod tests {
         let (mut mappo, mut collector) = setup(20, false);
         mappo.config.critic_warmup_iterations = 1;
         let chunks = Chunks::collect(&mut collector, 1);
-        let params = |m: &Mappo| {
-            let (mut actor, mut critic) = (Vec::new(), Vec::new());
-            for (name, var) in m.net.params.names().iter().zip(m.net.params.vars()) {
-                let values = var.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                if name.starts_with(CRITIC_PREFIX) {
-                    critic.extend(values);
-                } else {
-                    actor.extend(values);
-                }
-            }
-            (actor, critic)
+        let values = |vars: &[Var]| -> Vec<f32> {
+            vars.iter()
+                .flat_map(|v| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
         };
+        let params = |m: &Mappo| (values(&m.actor_vars), values(&m.critic_vars));
         let mut rng = Pcg64Mcg::seed_from_u64(1);
         let (actor_0, critic_0) = params(&mappo);
         mappo.update(&chunks.views(), &mut rng, 1).unwrap();
