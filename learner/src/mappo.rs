@@ -74,6 +74,10 @@ pub struct MappoConfig {
     /// student's: `distill`): PPO's advantages from a random critic would first steer the
     /// policy by noise. (default 0: ours, training from scratch needs none.)
     pub critic_warmup_iterations: u64,
+    /// Both learning rates fall linearly from `adam.lr` at the run's start to 0 at its
+    /// `total_env_steps` (the reference's `use_linear_lr_decay`), set before each update from
+    /// the env steps already trained. (default false: reference.)
+    pub linear_lr_decay: bool,
 }
 
 impl Default for MappoConfig {
@@ -99,6 +103,7 @@ impl Default for MappoConfig {
             normalizer_beta: 0.99999,
             per_agent_policies: false,
             critic_warmup_iterations: 0,
+            linear_lr_decay: false,
         }
     }
 }
@@ -277,6 +282,20 @@ impl Mappo {
             config,
             net,
         })
+    }
+
+    /// Sets both networks' learning rate for the next update, `trained` ∈ [0, 1) of the way
+    /// through the run: `adam.lr`, or with `linear_lr_decay` `adam.lr · (1 − trained)`.
+    /// Returns the rate.
+    pub fn schedule_learning_rate(&mut self, trained: f64) -> f64 {
+        let lr = if self.config.linear_lr_decay {
+            self.config.adam.lr * (1.0 - trained)
+        } else {
+            self.config.adam.lr
+        };
+        self.actor_adam.set_learning_rate(lr);
+        self.critic_adam.set_learning_rate(lr);
+        lr
     }
 
     /// One MAPPO update on a batch of chunks; `iteration` (the run's, from 1) names it in errors
@@ -1043,6 +1062,34 @@ mod tests {
             params(&mappo).0,
             "after the warm-up the actor trains"
         );
+    }
+
+    #[test]
+    fn the_linear_decay_scales_both_learning_rates_by_what_is_left_of_the_run() {
+        let (mut mappo, mut collector) = setup(10, false);
+        let lr = mappo.config.adam.lr;
+        assert_eq!(mappo.schedule_learning_rate(0.75), lr, "off by default");
+        mappo.config.linear_lr_decay = true;
+        assert_eq!(mappo.schedule_learning_rate(0.0), lr);
+        assert_eq!(mappo.schedule_learning_rate(0.75), lr * 0.25);
+        assert_eq!(mappo.actor_adam.learning_rate(), lr * 0.25);
+        assert_eq!(mappo.critic_adam.learning_rate(), lr * 0.25);
+        // At the run's end the rate is 0: the actor takes Adam steps but does not move. (The
+        // critic's head would: PopArt rescales it with the statistics.)
+        mappo.schedule_learning_rate(1.0);
+        let chunks = Chunks::collect(&mut collector, 1);
+        let actor = |m: &Mappo| -> Vec<f32> {
+            m.actor_vars
+                .iter()
+                .flat_map(|v| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let before = actor(&mappo);
+        mappo
+            .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 1)
+            .unwrap();
+        assert!(mappo.actor_adam.steps() > 0);
+        assert_eq!(before, actor(&mappo));
     }
 
     #[test]

@@ -70,6 +70,7 @@ pub struct IterationMetrics {
     pub approx_kl: f64,
     pub clip_fraction: f64,
     pub explained_variance: f64,
+    pub learning_rate: f64,
     pub grad_norm_actor: f64,
     pub grad_norm_critic: f64,
     pub popart_mean: f64,

@@ -67,6 +67,16 @@ impl Adam {
         Ok(())
     }
 
+    /// Sets the learning rate of the steps that follow (a schedule's).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.config.lr = lr;
+    }
+
+    /// The learning rate of the next step.
+    pub fn learning_rate(&self) -> f64 {
+        self.config.lr
+    }
+
     /// Steps taken.
     pub fn steps(&self) -> u64 {
         self.step

@@ -338,6 +338,9 @@ impl Trainer {
                     .map(|v| v.header.policy_version)
                     .min()
                     .unwrap_or(0);
+                let learning_rate = self.mappo.schedule_learning_rate(
+                    self.env_steps as f64 / self.config.total_env_steps as f64,
+                );
                 let t1 = Instant::now();
                 let update = self
                     .mappo
@@ -393,6 +396,7 @@ impl Trainer {
                     approx_kl: update.approx_kl,
                     clip_fraction: update.clip_fraction,
                     explained_variance: update.explained_variance,
+                    learning_rate,
                     grad_norm_actor: update.grad_norm_actor,
                     grad_norm_critic: update.grad_norm_critic,
                     popart_mean: update.popart_mean,
