@@ -188,6 +188,22 @@ pub struct RewardConfig {
     /// that the statistics report, is unchanged. (default: none, the paper's eq. 3; our
     /// addition.)
     pub cruise_speed: Option<f32>,
+    /// What the reward's formation term pays for the normalized error E/G. (default:
+    /// `normalized_error`, the paper's eq. 4.)
+    pub formation_penalty: FormationPenalty,
+}
+
+/// The reward's formation term as a function of E/G. r_form, the paper's −E/G that the
+/// statistics report, is the same with either.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FormationPenalty {
+    /// −E/G (paper eq. 4). E sums squared deviations, so the pull toward the formation fades
+    /// as they shrink: its slope in the RMS deviation is proportional to that deviation.
+    NormalizedError,
+    /// −√(E/G), the normalized RMS deviation: as steep near the formation as far from it.
+    /// (Our addition.)
+    RootNormalizedError,
 }
 
 /// What r_navi measures the progress of.
@@ -397,6 +413,7 @@ impl Default for RewardConfig {
             shared: true,
             navigation: NavigationTarget::Agent,
             cruise_speed: None,
+            formation_penalty: FormationPenalty::NormalizedError,
         }
     }
 }
@@ -623,6 +640,13 @@ impl SimConfig {
                 "pays the formation task's progress; scenario.task = \"leader_follower\" pays for tracking its slot instead",
             )?;
         }
+        check(
+            r.formation_penalty == FormationPenalty::NormalizedError
+                || c.scenario.task == Task::Formation,
+            "reward.formation_penalty",
+            "root_normalized_error",
+            "shapes the formation task's reward; scenario.task = \"leader_follower\" pays for tracking its slot instead",
+        )?;
         non_negative("reward.margins.agent_agent", r.margins.agent_agent)?;
         non_negative("reward.margins.agent_obstacle", r.margins.agent_obstacle)?;
 

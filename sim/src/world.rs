@@ -12,7 +12,8 @@
 //! team centroid's D^t with `reward.navigation = "centroid"`) and
 //! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles. With
 //! `reward.cruise_speed` v_c the navigation term pays most at cruise speed: α·p(r_navi,i) with
-//! p(x) = x up to x = v_c·Δt and 2·v_c·Δt − x beyond it.
+//! p(x) = x up to x = v_c·Δt and 2·v_c·Δt − x beyond it. With `reward.formation_penalty =
+//! "root_normalized_error"` the formation term pays −√(E/G) instead of r_form.
 //!
 //! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
 //! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
@@ -32,7 +33,9 @@ use rand_pcg::Pcg64Mcg;
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use crate::config::{CollisionResponse, NavigationTarget, NeighbourOrder, SimConfig, Task};
+use crate::config::{
+    CollisionResponse, FormationPenalty, NavigationTarget, NeighbourOrder, SimConfig, Task,
+};
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
@@ -157,7 +160,8 @@ pub struct RewardParts {
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
     /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
-    /// paid most at `reward.cruise_speed`), the tracking reward in the leader-follower task
+    /// paid most at `reward.cruise_speed`, r_form as `reward.formation_penalty` shapes it),
+    /// the tracking reward in the leader-follower task
     /// (module docs).
     pub total: f32,
 }
@@ -538,6 +542,10 @@ impl World {
 
         self.update_formation_error();
         let r_form = -(self.formation_error / self.formation_scale) as f32;
+        let paid_form = match cfg.reward.formation_penalty {
+            FormationPenalty::NormalizedError => r_form,
+            FormationPenalty::RootNormalizedError => -(-r_form).sqrt(),
+        };
         let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
         let cruise_step = cfg
             .reward
@@ -567,7 +575,7 @@ impl World {
                     leader.distance_to_target[i] = d_target;
                     -d_target * d_target / team_scale + alpha * follow + beta * avoid
                 }
-                _ => r_form + alpha * paid_progress(navi, cruise_step) + beta * avoid,
+                _ => paid_form + alpha * paid_progress(navi, cruise_step) + beta * avoid,
             };
             self.rewards[i] = RewardParts {
                 form: r_form,

@@ -4,7 +4,7 @@
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use sim::config::{ScheduledDisconnection, SimConfig};
+use sim::config::{FormationPenalty, ScheduledDisconnection, SimConfig};
 use sim::controller::ObservationBuffers;
 use sim::kinematics::VehicleState;
 use sim::lidar::Circle;
@@ -375,6 +375,54 @@ fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
                 c.total
             );
         }
+    }
+}
+
+#[test]
+fn the_root_formation_penalty_pays_the_root_of_the_error_and_reports_r_form() {
+    // Four agents abreast, a line and not the square: E/G is well away from 0 and 1, where the
+    // root and the error itself would agree.
+    let one_step = |penalty: FormationPenalty| {
+        let mut config = SimConfig::default();
+        config.reward.formation_penalty = penalty;
+        let mut world = World::new(params(config), 0, 1).unwrap();
+        world
+            .place(
+                &[
+                    at_rest(0.0, -4.5),
+                    at_rest(0.0, -1.5),
+                    at_rest(0.0, 1.5),
+                    at_rest(0.0, 4.5),
+                ],
+                &[],
+                [40.0, 0.0],
+            )
+            .unwrap();
+        world.step(&[1, 1, 1, 1], 0).unwrap();
+        let error = world.normalized_formation_error() as f32;
+        ((0..4).map(|i| world.reward(i)).collect::<Vec<_>>(), error)
+    };
+    let (paper, error) = one_step(FormationPenalty::NormalizedError);
+    let (root, _) = one_step(FormationPenalty::RootNormalizedError);
+    assert!(error > 0.05 && error < 0.95, "E/G {error}");
+    let defaults = SimConfig::default().reward;
+    for (i, (r, p)) in root.iter().zip(&paper).enumerate() {
+        assert_eq!(
+            (r.form, r.navi, r.avoid),
+            (p.form, p.navi, p.avoid),
+            "agent {i}"
+        );
+        assert!(
+            (p.form + error).abs() < 1e-6,
+            "agent {i}: r_form {}",
+            p.form
+        );
+        let expected = -error.sqrt() + defaults.alpha * r.navi + defaults.beta * r.avoid;
+        assert!(
+            (r.total - expected).abs() < 1e-5,
+            "agent {i}: total {} vs {expected}",
+            r.total
+        );
     }
 }
 
@@ -807,6 +855,17 @@ mod config_errors {
         let e = error_of("[reward]\ncruise_speed = 0.6\n[scenario]\ntask = \"leader_follower\"\n");
         assert!(
             e.contains("reward.cruise_speed") && e.contains("leader_follower"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_root_formation_penalty_in_the_leader_follower_task_is_refused() {
+        let e = error_of(
+            "[reward]\nformation_penalty = \"root_normalized_error\"\n[scenario]\ntask = \"leader_follower\"\n",
+        );
+        assert!(
+            e.contains("reward.formation_penalty") && e.contains("leader_follower"),
             "{e}"
         );
     }
