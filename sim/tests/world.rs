@@ -326,27 +326,32 @@ fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_di
     }
 }
 
+/// Four agents abreast, 3 m apart (no collisions; a line, not the square), after one step
+/// driving at v_max = 1 m/s along +x toward the destination: about 0.1 m of progress each.
+fn abreast_after_one_step(config: SimConfig) -> World {
+    let mut world = World::new(params(config), 0, 1).unwrap();
+    world
+        .place(
+            &[
+                at_rest(0.0, -4.5),
+                at_rest(0.0, -1.5),
+                at_rest(0.0, 1.5),
+                at_rest(0.0, 4.5),
+            ],
+            &[],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    world.step(&[1, 1, 1, 1], 0).unwrap();
+    world
+}
+
 #[test]
 fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
-    // Four agents abreast, 3 m apart (no collisions), driving at v_max = 1 m/s along +x toward
-    // the destination: about 0.1 m of progress per 0.1 s step each.
     let drive_one_step = |cruise_speed: Option<f32>| {
         let mut config = SimConfig::default();
         config.reward.cruise_speed = cruise_speed;
-        let mut world = World::new(params(config), 0, 1).unwrap();
-        world
-            .place(
-                &[
-                    at_rest(0.0, -4.5),
-                    at_rest(0.0, -1.5),
-                    at_rest(0.0, 1.5),
-                    at_rest(0.0, 4.5),
-                ],
-                &[],
-                [40.0, 0.0],
-            )
-            .unwrap();
-        world.step(&[1, 1, 1, 1], 0).unwrap();
+        let world = abreast_after_one_step(config);
         (0..4).map(|i| world.reward(i)).collect::<Vec<_>>()
     };
     let without_cruise = drive_one_step(None);
@@ -380,25 +385,12 @@ fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
 
 #[test]
 fn the_root_formation_penalty_pays_the_root_of_the_error_and_reports_r_form() {
-    // Four agents abreast, a line and not the square: E/G is well away from 0 and 1, where the
-    // root and the error itself would agree.
+    // A line and not the square: E/G is well away from 0 and 1, where the root and the error
+    // itself would agree.
     let one_step = |penalty: FormationPenalty| {
         let mut config = SimConfig::default();
         config.reward.formation_penalty = penalty;
-        let mut world = World::new(params(config), 0, 1).unwrap();
-        world
-            .place(
-                &[
-                    at_rest(0.0, -4.5),
-                    at_rest(0.0, -1.5),
-                    at_rest(0.0, 1.5),
-                    at_rest(0.0, 4.5),
-                ],
-                &[],
-                [40.0, 0.0],
-            )
-            .unwrap();
-        world.step(&[1, 1, 1, 1], 0).unwrap();
+        let world = abreast_after_one_step(config);
         let error = world.normalized_formation_error() as f32;
         ((0..4).map(|i| world.reward(i)).collect::<Vec<_>>(), error)
     };
