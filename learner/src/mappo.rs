@@ -928,6 +928,13 @@ mod tests {
         out
     }
 
+    /// The values of `vars`, flattened in order.
+    fn flat_vars(vars: &[Var]) -> Vec<f32> {
+        vars.iter()
+            .flat_map(|v| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    }
+
     #[test]
     fn recomputed_sequence_start_states_are_the_behaviour_policys() {
         // Chunk A's state after its last step is what chunk B stores as its start state: the
@@ -1040,12 +1047,7 @@ mod tests {
         let (mut mappo, mut collector) = setup(20, false);
         mappo.config.critic_warmup_iterations = 1;
         let chunks = Chunks::collect(&mut collector, 1);
-        let values = |vars: &[Var]| -> Vec<f32> {
-            vars.iter()
-                .flat_map(|v| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
-                .collect()
-        };
-        let params = |m: &Mappo| (values(&m.actor_vars), values(&m.critic_vars));
+        let params = |m: &Mappo| (flat_vars(&m.actor_vars), flat_vars(&m.critic_vars));
         let mut rng = Pcg64Mcg::seed_from_u64(1);
         let (actor_0, critic_0) = params(&mappo);
         mappo.update(&chunks.views(), &mut rng, 1).unwrap();
@@ -1078,18 +1080,12 @@ mod tests {
         // critic's head would: PopArt rescales it with the statistics.)
         mappo.schedule_learning_rate(1.0);
         let chunks = Chunks::collect(&mut collector, 1);
-        let actor = |m: &Mappo| -> Vec<f32> {
-            m.actor_vars
-                .iter()
-                .flat_map(|v| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
-                .collect()
-        };
-        let before = actor(&mappo);
+        let before = flat_vars(&mappo.actor_vars);
         mappo
             .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 1)
             .unwrap();
         assert!(mappo.actor_adam.steps() > 0);
-        assert_eq!(before, actor(&mappo));
+        assert_eq!(before, flat_vars(&mappo.actor_vars));
     }
 
     #[test]
