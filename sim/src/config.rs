@@ -191,6 +191,9 @@ pub struct RewardConfig {
     /// What the reward's formation term pays for the normalized error E/G. (default:
     /// `normalized_error`, the paper's eq. 4.)
     pub formation_penalty: FormationPenalty,
+    /// Whose deviation the reward's formation term measures. (default: `team`, the paper's
+    /// eq. 4.)
+    pub formation_credit: FormationCredit,
 }
 
 /// The reward's formation term as a function of E/G. r_form, the paper's −E/G that the
@@ -204,6 +207,21 @@ pub enum FormationPenalty {
     /// −√(E/G), the normalized RMS deviation: as steep near the formation as far from it.
     /// (Our addition.)
     RootNormalizedError,
+}
+
+/// Whose deviation from the formation an agent's reward pays for. r_form, the team's −E/G
+/// that the statistics report, is the same with either.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FormationCredit {
+    /// The team's E/G, the same for every agent (paper eq. 4).
+    Team,
+    /// Agent i's own share: n·e_i/G with e_i = ‖p_i − s_i‖², s_i its slot in the team's best
+    /// fit (eq. 2's rotation, translation and assignment) and n the active agents. The shares
+    /// sum to E, so the team's mean of the linear term is still −E/G, but each agent's term
+    /// moves with its own position more than with the others' random actions. Needs
+    /// `reward.shared = false`: the team's mean would average the shares back. (Our addition.)
+    OwnSlot,
 }
 
 /// What r_navi measures the progress of.
@@ -414,6 +432,7 @@ impl Default for RewardConfig {
             navigation: NavigationTarget::Agent,
             cruise_speed: None,
             formation_penalty: FormationPenalty::NormalizedError,
+            formation_credit: FormationCredit::Team,
         }
     }
 }
@@ -647,6 +666,20 @@ impl SimConfig {
             "root_normalized_error",
             "shapes the formation task's reward; scenario.task = \"leader_follower\" pays for tracking its slot instead",
         )?;
+        if r.formation_credit == FormationCredit::OwnSlot {
+            check(
+                c.scenario.task == Task::Formation,
+                "reward.formation_credit",
+                "own_slot",
+                "shapes the formation task's reward; scenario.task = \"leader_follower\" pays for tracking its slot instead",
+            )?;
+            check(
+                !r.shared,
+                "reward.formation_credit",
+                "own_slot",
+                "pays each agent for its own slot, and reward.shared = true averages the shares back into the team's E/G: set reward.shared = false",
+            )?;
+        }
         non_negative("reward.margins.agent_agent", r.margins.agent_agent)?;
         non_negative("reward.margins.agent_obstacle", r.margins.agent_obstacle)?;
 

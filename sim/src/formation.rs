@@ -166,6 +166,26 @@ impl IdealFormation {
         }
     }
 
+    /// E(p, q), and in `shares` each agent's part of it, ‖p_i − s_i‖² with s_i its slot in the
+    /// best fit ([`IdealFormation::fit`]), in agent order. The parts sum to E: the best
+    /// translation puts the centroids together, so the fitted slots are exactly what E measures
+    /// p against.
+    pub fn error_shares(
+        &self,
+        p: &[[f64; 2]],
+        options: ErrorOptions,
+        shares: &mut Vec<f64>,
+    ) -> f64 {
+        let fit = self.fit(p, options);
+        shares.clear();
+        shares.extend(
+            p.iter()
+                .zip(&fit.slots)
+                .map(|(pi, si)| (pi[0] - si[0]).powi(2) + (pi[1] - si[1]).powi(2)),
+        );
+        fit.error
+    }
+
     /// Σ|p̃|² + Σ|q̃|², z = Σ conj(q̃_slot(i))·p̃_i and z' = Σ q̃_slot(i)·p̃_i.
     #[inline]
     fn cross_sums(&self, p: &[[f64; 2]], c: [f64; 2], slot: impl Fn(usize) -> usize) -> CrossSums {

@@ -13,7 +13,10 @@
 //! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles. With
 //! `reward.cruise_speed` v_c the navigation term pays most at cruise speed: α·p(r_navi,i) with
 //! p(x) = x up to x = v_c·Δt and 2·v_c·Δt − x beyond it. With `reward.formation_penalty =
-//! "root_normalized_error"` the formation term pays −√(E/G) instead of r_form.
+//! "root_normalized_error"` the formation term pays −√(E/G) instead of r_form. With
+//! `reward.formation_credit = "own_slot"` agent i's formation term measures n·e_i/G instead of
+//! E/G, e_i = ‖p_i − s_i‖² its squared distance to its slot s_i in eq. 2's best fit, n the active
+//! agents: Σ e_i = E, so the team's mean of n·e_i/G is E/G.
 //!
 //! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
 //! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
@@ -34,7 +37,8 @@ use std::f32::consts::PI;
 use std::sync::Arc;
 
 use crate::config::{
-    CollisionResponse, FormationPenalty, NavigationTarget, NeighbourOrder, SimConfig, Task,
+    CollisionResponse, FormationCredit, FormationPenalty, NavigationTarget, NeighbourOrder,
+    SimConfig, Task,
 };
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
@@ -160,7 +164,8 @@ pub struct RewardParts {
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
     /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
-    /// paid most at `reward.cruise_speed`, r_form as `reward.formation_penalty` shapes it),
+    /// paid most at `reward.cruise_speed`, r_form as `reward.formation_penalty` and
+    /// `reward.formation_credit` shape it),
     /// the tracking reward in the leader-follower task
     /// (module docs).
     pub total: f32,
@@ -173,6 +178,15 @@ fn paid_progress(navi: f32, cruise_step: f32) -> f32 {
         navi
     } else {
         2.0 * cruise_step - navi
+    }
+}
+
+/// What the formation term pays for a normalized error x (`reward.formation_penalty`): −x or
+/// −√x.
+fn paid_formation(penalty: FormationPenalty, x: f64) -> f32 {
+    match penalty {
+        FormationPenalty::NormalizedError => -x as f32,
+        FormationPenalty::RootNormalizedError => -x.sqrt() as f32,
     }
 }
 
@@ -212,6 +226,9 @@ pub struct World {
     next_scheduled: usize,
     ideal_changed: bool,
     positions_scratch: Vec<[f64; 2]>,
+    /// Each active agent's part of E, in the order of `positions_scratch` (filled with
+    /// `reward.formation_credit = "own_slot"` only).
+    formation_shares: Vec<f64>,
     episode: EpisodeAccumulator,
     /// The leader-follower task's state, `None` in the formation task.
     leader: Option<VirtualLeader>,
@@ -279,6 +296,7 @@ impl World {
             next_scheduled: 0,
             ideal_changed: false,
             positions_scratch: Vec::with_capacity(n),
+            formation_shares: Vec::with_capacity(n),
             episode: EpisodeAccumulator::default(),
             leader: (params.config.scenario.task == Task::LeaderFollower)
                 .then(VirtualLeader::default),
@@ -541,11 +559,12 @@ impl World {
         }
 
         self.update_formation_error();
-        let r_form = -(self.formation_error / self.formation_scale) as f32;
-        let paid_form = match cfg.reward.formation_penalty {
-            FormationPenalty::NormalizedError => r_form,
-            FormationPenalty::RootNormalizedError => -(-r_form).sqrt(),
-        };
+        let normalized_error = self.formation_error / self.formation_scale;
+        let r_form = -normalized_error as f32;
+        let penalty = cfg.reward.formation_penalty;
+        let team_form = paid_formation(penalty, normalized_error);
+        let active_agents = self.positions_scratch.len() as f64;
+        let mut active_index = 0;
         let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
         let cruise_step = cfg
             .reward
@@ -562,6 +581,14 @@ impl World {
                 self.rewards[i] = RewardParts::default();
                 continue;
             }
+            let paid_form = match cfg.reward.formation_credit {
+                FormationCredit::Team => team_form,
+                FormationCredit::OwnSlot => paid_formation(
+                    penalty,
+                    active_agents * self.formation_shares[active_index] / self.formation_scale,
+                ),
+            };
+            active_index += 1;
             let d = self.navigation_distance(i, shared_navigation);
             let navi = self.navigation_distance_before[i] - d;
             self.navigation_distance_before[i] = d;
@@ -706,12 +733,22 @@ impl World {
         }
         match p.ideal(self.positions_scratch.len()) {
             Some(ideal) => {
-                self.formation_error = ideal.error(&self.positions_scratch, p.error_options);
+                self.formation_error = match p.config.reward.formation_credit {
+                    FormationCredit::Team => ideal.error(&self.positions_scratch, p.error_options),
+                    FormationCredit::OwnSlot => ideal.error_shares(
+                        &self.positions_scratch,
+                        p.error_options,
+                        &mut self.formation_shares,
+                    ),
+                };
                 self.formation_scale = ideal.scale();
             }
             None => {
                 self.formation_error = 0.0;
                 self.formation_scale = 1.0;
+                self.formation_shares.clear();
+                self.formation_shares
+                    .resize(self.positions_scratch.len(), 0.0);
             }
         }
     }

@@ -7,6 +7,11 @@ use std::f64::consts::TAU;
 /// E by brute force: for a rotation θ the best translation matches the centroids, so
 /// E(θ) = Σ|p̃_i − R(θ) q̃_i|²; scan θ on a fine grid, then refine by golden-section search.
 fn brute_force_error(p: &[[f64; 2]], q: &[[f64; 2]], mirror: bool) -> f64 {
+    brute_force_shares(p, q, mirror).iter().sum()
+}
+
+/// The terms |p̃_i − R(θ) q̃_i|² of E(θ) at the brute-force θ of [`brute_force_error`].
+fn brute_force_shares(p: &[[f64; 2]], q: &[[f64; 2]], mirror: bool) -> Vec<f64> {
     let centre = |s: &[[f64; 2]]| {
         let n = s.len() as f64;
         [
@@ -15,7 +20,7 @@ fn brute_force_error(p: &[[f64; 2]], q: &[[f64; 2]], mirror: bool) -> f64 {
         ]
     };
     let (cp, cq) = (centre(p), centre(q));
-    let at = |theta: f64| -> f64 {
+    let shares = |theta: f64| -> Vec<f64> {
         let (s, c) = theta.sin_cos();
         p.iter()
             .zip(q)
@@ -31,8 +36,9 @@ fn brute_force_error(p: &[[f64; 2]], q: &[[f64; 2]], mirror: bool) -> f64 {
                 let (rx, ry) = (c * qx - s * qy, s * qx + c * qy);
                 (a[0] - cp[0] - rx).powi(2) + (a[1] - cp[1] - ry).powi(2)
             })
-            .sum()
+            .collect()
     };
+    let at = |theta: f64| -> f64 { shares(theta).iter().sum() };
     let grid = 7200;
     let step = TAU / grid as f64;
     let best = (0..grid)
@@ -45,7 +51,7 @@ fn brute_force_error(p: &[[f64; 2]], q: &[[f64; 2]], mirror: bool) -> f64 {
         let (m1, m2) = (hi - g * (hi - lo), lo + g * (hi - lo));
         if at(m1) < at(m2) { hi = m2 } else { lo = m1 }
     }
-    at(0.5 * (lo + hi))
+    shares(0.5 * (lo + hi))
 }
 
 fn rigid(q: &[[f64; 2]], theta: f64, t: [f64; 2]) -> Vec<[f64; 2]> {
@@ -80,6 +86,26 @@ proptest! {
         let closed = sut.error(&p, ErrorOptions::default());
         let brute = brute_force_error(&p, &q32, false);
         prop_assert!((closed - brute).abs() <= 1e-6 * brute.max(1e-9) + 1e-9, "closed {closed} brute {brute}");
+    }
+
+    #[test]
+    fn error_shares_are_each_agents_part_of_the_brute_force_minimum(
+        p in points_strategy(5), s in 0.5f32..5.0,
+    ) {
+        let sut = IdealFormation::regular_polygon(5, s).unwrap();
+        let mut shares = Vec::new();
+        let error = sut.error_shares(&p, ErrorOptions::default(), &mut shares);
+        let brute = brute_force_shares(&p, sut.points(), false);
+        let tolerance = 1e-6 * error.max(1.0);
+        for (i, (share, expected)) in shares.iter().zip(&brute).enumerate() {
+            prop_assert!((share - expected).abs() <= tolerance, "agent {i}: {share} vs {expected}");
+        }
+        prop_assert!((shares.iter().sum::<f64>() - error).abs() <= tolerance);
+        // With the assignment minimized too, the parts still add up to E.
+        let assigned = ErrorOptions { allow_reflection: true, optimal_assignment: true };
+        let error = sut.error_shares(&p, assigned, &mut shares);
+        prop_assert!((error - sut.error(&p, assigned)).abs() <= 1e-12);
+        prop_assert!((shares.iter().sum::<f64>() - error).abs() <= tolerance);
     }
 
     #[test]

@@ -4,7 +4,7 @@
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use sim::config::{FormationPenalty, ScheduledDisconnection, SimConfig};
+use sim::config::{FormationCredit, FormationPenalty, ScheduledDisconnection, SimConfig};
 use sim::controller::ObservationBuffers;
 use sim::kinematics::VehicleState;
 use sim::lidar::Circle;
@@ -415,6 +415,49 @@ fn the_root_formation_penalty_pays_the_root_of_the_error_and_reports_r_form() {
             "agent {i}: total {} vs {expected}",
             r.total
         );
+    }
+}
+
+#[test]
+fn own_slot_credit_pays_each_agent_for_its_distance_to_its_fitted_slot() {
+    for penalty in [
+        FormationPenalty::NormalizedError,
+        FormationPenalty::RootNormalizedError,
+    ] {
+        let mut config = SimConfig::default();
+        config.reward.formation_penalty = penalty;
+        config.reward.formation_credit = FormationCredit::OwnSlot;
+        config.reward.shared = false;
+        let world = abreast_after_one_step(config);
+        let ideal = world.ideal().unwrap();
+        let centres: Vec<[f64; 2]> = (0..4).map(|i| world.centre(i).map(f64::from)).collect();
+        let fit = ideal.fit(&centres, world.params().error_options);
+        let error = world.normalized_formation_error();
+        let defaults = SimConfig::default().reward;
+        let mut own_errors = Vec::new();
+        for (i, ([x, y], [sx, sy])) in centres.iter().zip(&fit.slots).enumerate() {
+            let r = world.reward(i);
+            let own = 4.0 * ((x - sx).powi(2) + (y - sy).powi(2)) / ideal.scale();
+            let paid = match penalty {
+                FormationPenalty::NormalizedError => -own,
+                FormationPenalty::RootNormalizedError => -own.sqrt(),
+            } as f32;
+            let expected = paid + defaults.alpha * r.navi + defaults.beta * r.avoid;
+            assert!(
+                (r.total - expected).abs() < 1e-5,
+                "{penalty:?}, agent {i}: total {} vs {expected}",
+                r.total
+            );
+            assert!((r.form + error as f32).abs() < 1e-6, "r_form is the team's");
+            own_errors.push(own);
+        }
+        // The parts average to the team's E/G, and in a line they differ from agent to agent.
+        let mean = own_errors.iter().sum::<f64>() / 4.0;
+        assert!((mean - error).abs() < 1e-9, "mean {mean} vs E/G {error}");
+        let (least, most) = own_errors
+            .iter()
+            .fold((f64::INFINITY, 0f64), |(lo, hi), &e| (lo.min(e), hi.max(e)));
+        assert!(most > least + 0.01, "{own_errors:?}");
     }
 }
 
@@ -859,6 +902,22 @@ mod config_errors {
         assert!(
             e.contains("reward.formation_penalty") && e.contains("leader_follower"),
             "{e}"
+        );
+    }
+
+    #[test]
+    fn own_slot_credit_with_shared_rewards_or_in_the_leader_follower_task_is_refused() {
+        let shared = error_of("[reward]\nformation_credit = \"own_slot\"\n");
+        assert!(
+            shared.contains("reward.formation_credit") && shared.contains("reward.shared = false"),
+            "{shared}"
+        );
+        let follower = error_of(
+            "[reward]\nformation_credit = \"own_slot\"\nshared = false\n[scenario]\ntask = \"leader_follower\"\n",
+        );
+        assert!(
+            follower.contains("reward.formation_credit") && follower.contains("leader_follower"),
+            "{follower}"
         );
     }
 
