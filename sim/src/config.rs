@@ -194,6 +194,8 @@ pub struct RewardConfig {
     /// Whose deviation the reward's formation term measures. (default: `team`, the paper's
     /// eq. 4.)
     pub formation_credit: FormationCredit,
+    /// Whose move the reward's navigation term pays for. (default: `team`, r_navi itself.)
+    pub navigation_credit: NavigationCredit,
 }
 
 /// The reward's formation term as a function of E/G. r_form, the paper's −E/G that the
@@ -222,6 +224,23 @@ pub enum FormationCredit {
     /// moves with its own position more than with the others' random actions. Needs
     /// `reward.shared = false`: the team's mean would average the shares back. (Our addition.)
     OwnSlot,
+}
+
+/// Whose move an agent's navigation term pays for. r_navi, the progress that the statistics
+/// report, is the same with either.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NavigationCredit {
+    /// r_navi as `reward.navigation` measures it.
+    Team,
+    /// Agent i's own move along the team's way: (c_i^t − c_i^{t−1})·u, u the unit vector from
+    /// the active agents' centroid toward the destination as the step starts. The team's mean
+    /// is the centroid's move along u, so the moves add up to the centroid's progress (to first
+    /// order; exactly when the centroid moves straight at the destination), but each agent's
+    /// term moves with its own driving instead of a fifth of it in a team of five, as its
+    /// own-slot formation term does. Needs `reward.navigation = "centroid"` (u is the
+    /// centroid's way) and `reward.shared = false`. (Our addition.)
+    OwnMove,
 }
 
 /// What r_navi measures the progress of.
@@ -433,6 +452,7 @@ impl Default for RewardConfig {
             cruise_speed: None,
             formation_penalty: FormationPenalty::NormalizedError,
             formation_credit: FormationCredit::Team,
+            navigation_credit: NavigationCredit::Team,
         }
     }
 }
@@ -678,6 +698,20 @@ impl SimConfig {
                 "reward.formation_credit",
                 "own_slot",
                 "pays each agent for its own slot, and reward.shared = true averages the shares back into the team's E/G: set reward.shared = false",
+            )?;
+        }
+        if r.navigation_credit == NavigationCredit::OwnMove {
+            check(
+                r.navigation == NavigationTarget::Centroid,
+                "reward.navigation_credit",
+                "own_move",
+                "measures each move along the centroid's way to the destination: set reward.navigation = \"centroid\"",
+            )?;
+            check(
+                !r.shared,
+                "reward.navigation_credit",
+                "own_move",
+                "pays each agent for its own move, and reward.shared = true averages the moves back into the team's progress: set reward.shared = false",
             )?;
         }
         non_negative("reward.margins.agent_agent", r.margins.agent_agent)?;

@@ -16,7 +16,10 @@
 //! "root_normalized_error"` the formation term pays −√(E/G) instead of r_form. With
 //! `reward.formation_credit = "own_slot"` agent i's formation term measures n·e_i/G instead of
 //! E/G, e_i = ‖p_i − s_i‖² its squared distance to its slot s_i in eq. 2's best fit, n the active
-//! agents: Σ e_i = E, so the team's mean of n·e_i/G is E/G.
+//! agents: Σ e_i = E, so the team's mean of n·e_i/G is E/G. With `reward.navigation_credit =
+//! "own_move"` agent i's navigation term measures its own move (c_i^t − c_i^{t−1})·u instead of
+//! r_navi, u the unit vector from the centroid toward the destination as the step starts: the
+//! team's mean is the centroid's move along u.
 //!
 //! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
 //! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
@@ -37,8 +40,8 @@ use std::f32::consts::PI;
 use std::sync::Arc;
 
 use crate::config::{
-    CollisionResponse, FormationCredit, FormationPenalty, NavigationTarget, NeighbourOrder,
-    SimConfig, Task,
+    CollisionResponse, FormationCredit, FormationPenalty, NavigationCredit, NavigationTarget,
+    NeighbourOrder, SimConfig, Task,
 };
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
@@ -164,8 +167,8 @@ pub struct RewardParts {
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
     /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
-    /// paid most at `reward.cruise_speed`, r_form as `reward.formation_penalty` and
-    /// `reward.formation_credit` shape it),
+    /// paid most at `reward.cruise_speed` and credited as `reward.navigation_credit` says, r_form
+    /// as `reward.formation_penalty` and `reward.formation_credit` shape it),
     /// the tracking reward in the leader-follower task
     /// (module docs).
     pub total: f32,
@@ -210,6 +213,8 @@ pub struct World {
     t: u32,
     vehicles: Vec<VehicleState>,
     centres: Vec<[f32; 2]>,
+    /// Where each body was as the step started (`reward.navigation_credit = "own_move"`).
+    centres_before: Vec<[f32; 2]>,
     active: Vec<bool>,
     frozen: Vec<bool>,
     destination: [f32; 2],
@@ -280,6 +285,7 @@ impl World {
             t: 0,
             vehicles: vec![VehicleState::default(); n],
             centres: vec![[0.0; 2]; n],
+            centres_before: vec![[0.0; 2]; n],
             active: vec![true; n],
             frozen: vec![false; n],
             destination: [0.0; 2],
@@ -538,6 +544,10 @@ impl World {
         self.last_actions.copy_from_slice(actions);
 
         self.disconnect_due();
+        let team_way = (cfg.reward.navigation_credit == NavigationCredit::OwnMove).then(|| {
+            self.centres_before.copy_from_slice(&self.centres);
+            self.centroid_way_to_destination()
+        });
 
         for i in 0..n {
             if self.active[i] && !self.frozen[i] {
@@ -602,7 +612,13 @@ impl World {
                     leader.distance_to_target[i] = d_target;
                     -d_target * d_target / team_scale + alpha * follow + beta * avoid
                 }
-                _ => paid_form + alpha * paid_progress(navi, cruise_step) + beta * avoid,
+                _ => {
+                    let credited = team_way.map_or(navi, |u| {
+                        let (c, b) = (self.centres[i], self.centres_before[i]);
+                        (c[0] - b[0]) * u[0] + (c[1] - b[1]) * u[1]
+                    });
+                    paid_form + alpha * paid_progress(credited, cruise_step) + beta * avoid
+                }
             };
             self.rewards[i] = RewardParts {
                 form: r_form,
@@ -753,7 +769,8 @@ impl World {
         }
     }
 
-    fn centroid_distance_to_destination(&self) -> f32 {
+    /// The active agents' centroid; `None` when no agent is active.
+    fn active_centroid(&self) -> Option<[f32; 2]> {
         let (mut sx, mut sy, mut k) = (0.0, 0.0, 0.0);
         for (c, &a) in self.centres.iter().zip(&self.active) {
             if a {
@@ -762,10 +779,27 @@ impl World {
                 k += 1.0;
             }
         }
-        if k == 0.0 {
-            return f32::INFINITY;
+        (k > 0.0).then(|| [sx / k, sy / k])
+    }
+
+    /// The unit vector from the active agents' centroid toward the destination; zero where the
+    /// centroid is on the destination or no agent is active.
+    fn centroid_way_to_destination(&self) -> [f32; 2] {
+        let Some(c) = self.active_centroid() else {
+            return [0.0; 2];
+        };
+        let (dx, dy) = (self.destination[0] - c[0], self.destination[1] - c[1]);
+        let d = length(dx, dy);
+        if d == 0.0 {
+            return [0.0; 2];
         }
-        length(self.destination[0] - sx / k, self.destination[1] - sy / k)
+        [dx / d, dy / d]
+    }
+
+    fn centroid_distance_to_destination(&self) -> f32 {
+        self.active_centroid().map_or(f32::INFINITY, |c| {
+            length(self.destination[0] - c[0], self.destination[1] - c[1])
+        })
     }
 
     /// Writes every slot's observation (N_max rows of `layout.width()`), shared observation

@@ -4,7 +4,10 @@
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use sim::config::{FormationCredit, FormationPenalty, ScheduledDisconnection, SimConfig};
+use sim::config::{
+    FormationCredit, FormationPenalty, NavigationCredit, NavigationTarget, ScheduledDisconnection,
+    SimConfig,
+};
 use sim::controller::ObservationBuffers;
 use sim::kinematics::VehicleState;
 use sim::lidar::Circle;
@@ -458,6 +461,54 @@ fn own_slot_credit_pays_each_agent_for_its_distance_to_its_fitted_slot() {
             .iter()
             .fold((f64::INFINITY, 0f64), |(lo, hi), &e| (lo.min(e), hi.max(e)));
         assert!(most > least + 0.01, "{own_errors:?}");
+    }
+}
+
+#[test]
+fn own_move_credit_pays_each_agent_for_its_own_move_along_the_centroids_way() {
+    let mut config = SimConfig::default();
+    config.reward.navigation = NavigationTarget::Centroid;
+    config.reward.navigation_credit = NavigationCredit::OwnMove;
+    config.reward.shared = false;
+    let mut world = World::new(params(config), 0, 1).unwrap();
+    // Abreast, the centroid at the origin and the destination straight ahead: the way is +x.
+    world
+        .place(
+            &[
+                at_rest(0.0, -4.5),
+                at_rest(0.0, -1.5),
+                at_rest(0.0, 1.5),
+                at_rest(0.0, 4.5),
+            ],
+            &[],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    let before: Vec<[f32; 2]> = (0..4).map(|i| world.centre(i)).collect();
+    // Agent 2 stays while the others drive.
+    world.step(&[1, 1, 0, 1], 0).unwrap();
+    let defaults = SimConfig::default().reward;
+    let mut moves = Vec::new();
+    for (i, b) in before.iter().enumerate() {
+        let r = world.reward(i);
+        let moved = world.centre(i)[0] - b[0];
+        let expected = r.form + defaults.alpha * moved + defaults.beta * r.avoid;
+        assert!(
+            (r.total - expected).abs() < 1e-5,
+            "agent {i}: total {} vs {expected}",
+            r.total
+        );
+        moves.push(moved);
+    }
+    assert!(moves[0] > 0.05 && moves[2].abs() < 1e-6, "{moves:?}");
+    // The moves average to the centroid's progress, which r_navi still reports for everyone.
+    let mean = moves.iter().sum::<f32>() / 4.0;
+    for i in 0..4 {
+        assert!(
+            (world.reward(i).navi - mean).abs() < 1e-5,
+            "agent {i}: r_navi {} vs the mean move {mean}",
+            world.reward(i).navi
+        );
     }
 }
 
@@ -918,6 +969,21 @@ mod config_errors {
         assert!(
             follower.contains("reward.formation_credit") && follower.contains("leader_follower"),
             "{follower}"
+        );
+    }
+
+    #[test]
+    fn own_move_credit_needs_centroid_navigation_and_individual_rewards() {
+        let agent = error_of("[reward]\nnavigation_credit = \"own_move\"\nshared = false\n");
+        assert!(
+            agent.contains("reward.navigation_credit") && agent.contains("centroid"),
+            "{agent}"
+        );
+        let shared =
+            error_of("[reward]\nnavigation_credit = \"own_move\"\nnavigation = \"centroid\"\n");
+        assert!(
+            shared.contains("reward.navigation_credit") && shared.contains("reward.shared = false"),
+            "{shared}"
         );
     }
 
