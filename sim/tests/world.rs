@@ -329,9 +329,9 @@ fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_di
     }
 }
 
-/// Four agents abreast, 3 m apart (no collisions; a line, not the square), after one step
-/// driving at v_max = 1 m/s along +x toward the destination: about 0.1 m of progress each.
-fn abreast_after_one_step(config: SimConfig) -> World {
+/// Four agents abreast at rest, 3 m apart along y (no collisions; a line, not the square), their
+/// centroid at the origin and the destination straight ahead at (40, 0).
+fn abreast(config: SimConfig) -> World {
     let mut world = World::new(params(config), 0, 1).unwrap();
     world
         .place(
@@ -345,6 +345,13 @@ fn abreast_after_one_step(config: SimConfig) -> World {
             [40.0, 0.0],
         )
         .unwrap();
+    world
+}
+
+/// [`abreast`] after one step driving at v_max = 1 m/s along +x toward the destination: about
+/// 0.1 m of progress each.
+fn abreast_after_one_step(config: SimConfig) -> World {
+    let mut world = abreast(config);
     world.step(&[1, 1, 1, 1], 0).unwrap();
     world
 }
@@ -470,20 +477,8 @@ fn own_move_credit_pays_each_agent_for_its_own_move_along_the_centroids_way() {
     config.reward.navigation = NavigationTarget::Centroid;
     config.reward.navigation_credit = NavigationCredit::OwnMove;
     config.reward.shared = false;
-    let mut world = World::new(params(config), 0, 1).unwrap();
-    // Abreast, the centroid at the origin and the destination straight ahead: the way is +x.
-    world
-        .place(
-            &[
-                at_rest(0.0, -4.5),
-                at_rest(0.0, -1.5),
-                at_rest(0.0, 1.5),
-                at_rest(0.0, 4.5),
-            ],
-            &[],
-            [40.0, 0.0],
-        )
-        .unwrap();
+    // Abreast, the destination straight ahead of the centroid: the way is +x.
+    let mut world = abreast(config);
     let before: Vec<[f32; 2]> = (0..4).map(|i| world.centre(i)).collect();
     // Agent 2 stays while the others drive.
     world.step(&[1, 1, 0, 1], 0).unwrap();
