@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Robustness of the relative sensing (issue 8, item 4): a trained policy evaluated under the
+# Robustness of the relative sensing (docs/RESULTS.md): a trained policy evaluated under the
 # simulator's sensing noise and link dropout, one factor at a time and all three at their worst —
 # range noise σ = 0, 0.05, 0.1 m; bearing noise 0, 2°, 5°; dropout 0, 10 %, 30 % — on the same
 # seeded episodes. Prints a Markdown table of E/G and the collision-free rate.

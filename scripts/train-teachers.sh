@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Teachers of the adaptation student (issue 6, paper §III-B): one MAPPO run per team size n = 3,
+# Teachers of the adaptation student (paper §III-B): one MAPPO run per team size n = 3,
 # 4, 5 (triangle, square, pentagon of side 4 m, level 0), each in the 5-slot observation layout
 # of configs/teacher-*.toml, so every teacher and the student share one input layout, trained
-# with four minibatches per PPO epoch (configs/train/4-minibatches.toml: docs/RESULTS.md). A run
-# that already has a checkpoint is resumed up to its budget instead of started again.
+# with four minibatches per PPO epoch (configs/train/4-minibatches.toml; the teachers' results:
+# docs/experiments/adaptation.md). A run that already has a checkpoint is resumed up to its budget
+# instead of started again.
 #
 #   scripts/train-teachers.sh                      # runs/teachers/{3,4,5}
 #   STEPS_5=8M OUT=runs/teachers scripts/train-teachers.sh
