@@ -35,13 +35,13 @@ fn main() -> anyhow::Result<()> {
     let scenario = match &config {
         Some(path) => sim::SimConfig::from_file(path)?,
         None => {
-            learner::checkpoint::Checkpoint::load(&checkpoint)?
+            learner::run::checkpoint::Checkpoint::load(&checkpoint)?
                 .config
                 .sim
         }
     };
-    learner::drive::eval_trace(&relform, &checkpoint, config.as_deref(), seed, &eval_trace)?;
-    let stats = learner::drive::hardware_in_the_loop(
+    learner::run::drive::eval_trace(&relform, &checkpoint, config.as_deref(), seed, &eval_trace)?;
+    let stats = learner::run::drive::hardware_in_the_loop(
         &relform,
         &checkpoint,
         scenario,
@@ -54,7 +54,7 @@ fn main() -> anyhow::Result<()> {
         stats.agents_at_end,
         serde_json::to_string(&stats)?
     );
-    let diff = learner::drive::compare_traces(&eval_trace, &hil_trace)?;
+    let diff = learner::run::drive::compare_traces(&eval_trace, &hil_trace)?;
     println!("traces apart: {}", serde_json::to_string(&diff)?);
     std::fs::remove_dir_all(&dir).ok();
     if diff.action_mismatches > 0 || diff.length_difference > 0 {

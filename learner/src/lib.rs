@@ -1,13 +1,17 @@
-//! Everything in relform that learns, and the `relform` command line on top of it.
+//! Everything in relform that learns, and the `relform` command line on top of it, on three
+//! levels that only ever look down:
 //!
-//! [`train`] runs the loop: [`transport`] receives rollout chunks from the actor processes in
-//! shared memory, [`mappo`] updates the networks ([`gae`], [`popart`], [`optim`]),
-//! [`curriculum`] raises the obstacle level, [`metrics`] and [`checkpoint`] record the run
-//! ([`run_config`] is what it is made of). [`distill`] trains one student from teachers for
-//! several team sizes. [`evaluate`] drives trained policies and the
-//! baselines, [`plot`] draws a run's curves, [`drive`] runs one real vehicle's policy (and the
-//! simulator standing in for the cars); `relform sim` and `relform bench` drive the simulator
-//! and measure throughput.
+//! - [`algo`]: what the paper trains, with no processes and no files — recurrent MAPPO
+//!   ([`algo::mappo`]) with GAE, PopArt and Adam, the recurrent training sequences, the
+//!   curriculum rule, and the distillation of teachers into one student ([`algo::distill`]).
+//! - [`run`]: processes and files — the training and distillation loops, the receiving side of
+//!   the rollout transport and the actor launch, checkpoints, the resolved run configuration,
+//!   metrics; and the evaluation, rendering, plotting, simulation, one-vehicle runtime and
+//!   benchmarks that the commands run.
+//! - [`cli`]: the `relform` commands, one file each: argument structs that resolve into
+//!   [`run`]'s and [`algo`]'s configuration types, and the dispatch.
+//!
+//! docs/ARCHITECTURE.md follows one rollout chunk through them.
 
 /// mimalloc instead of glibc's allocator in every program built on this crate (`relform` and
 /// the test binary alike): the learner's tensors are larger than glibc's mmap threshold, so
@@ -17,21 +21,6 @@
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-pub mod bench;
-pub mod checkpoint;
+pub mod algo;
 pub mod cli;
-pub mod curriculum;
-pub mod distill;
-pub mod drive;
-pub mod evaluate;
-pub mod gae;
-pub mod mappo;
-pub mod metrics;
-pub mod optim;
-pub mod plot;
-pub mod popart;
-pub mod run_config;
-mod sequences;
-mod simulate;
-pub mod train;
-pub mod transport;
+pub mod run;

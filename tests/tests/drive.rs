@@ -20,13 +20,13 @@ fn message(neighbours: &str) -> String {
 /// `relform drive` per car: the traces are the same, and differ with other sampling draws.
 fn assert_drives_as_eval(dir: &Path, model: &Path, scenario: &Path, seed: u64) {
     let eval_trace = dir.join("eval.jsonl");
-    learner::drive::eval_trace(Path::new(RELFORM), model, Some(scenario), seed, &eval_trace)
+    learner::run::drive::eval_trace(Path::new(RELFORM), model, Some(scenario), seed, &eval_trace)
         .unwrap();
 
     let hil_trace = dir.join("hil.jsonl");
     let hil = |sample_seed: u64| {
         let config = sim::SimConfig::from_file(scenario).unwrap();
-        learner::drive::hardware_in_the_loop(
+        learner::run::drive::hardware_in_the_loop(
             Path::new(RELFORM),
             model,
             config,
@@ -37,7 +37,7 @@ fn assert_drives_as_eval(dir: &Path, model: &Path, scenario: &Path, seed: u64) {
         .unwrap()
     };
     let stats = hil(seed);
-    let diff = learner::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
+    let diff = learner::run::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
     assert_eq!(diff.steps, stats.length as usize + 1, "{diff:?}");
     assert_eq!(diff.length_difference, 0, "{diff:?}");
     assert_eq!(diff.action_mismatches, 0, "{diff:?}");
@@ -45,7 +45,7 @@ fn assert_drives_as_eval(dir: &Path, model: &Path, scenario: &Path, seed: u64) {
 
     // The comparison sees a difference: other sampling draws drive otherwise.
     hil(seed + 1);
-    let other = learner::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
+    let other = learner::run::drive::compare_traces(&eval_trace, &hil_trace).unwrap();
     assert!(other.action_mismatches > 0, "{other:?}");
 }
 

@@ -212,7 +212,8 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
         || !actors.iter().any(|&a| alive(a)),
     );
 
-    let before = learner::checkpoint::Checkpoint::load(&checkpoint).expect("a whole checkpoint");
+    let before =
+        learner::run::checkpoint::Checkpoint::load(&checkpoint).expect("a whole checkpoint");
     let done = before.state.iteration;
     assert!(
         done >= 6 && done.is_multiple_of(3),
@@ -242,7 +243,7 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
             .output()
             .unwrap(),
     );
-    let after = learner::checkpoint::Checkpoint::load(&checkpoint).unwrap();
+    let after = learner::run::checkpoint::Checkpoint::load(&checkpoint).unwrap();
     assert_eq!(after.state.iteration, done + 3);
     assert_eq!(after.state.env_steps, budget);
     assert_eq!(
@@ -377,7 +378,7 @@ fn ctrl_c_checkpoints_and_stops_the_actors() {
         "the actor stopped with the learner"
     );
     // No checkpoint was due before 1000 iterations: this one is Ctrl-C's, of the last iteration.
-    let ckpt = learner::checkpoint::Checkpoint::load(&run).expect("a checkpoint on Ctrl-C");
+    let ckpt = learner::run::checkpoint::Checkpoint::load(&run).expect("a checkpoint on Ctrl-C");
     assert_eq!(ckpt.state.iteration, metrics(&run).len() as u64);
 }
 

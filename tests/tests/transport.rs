@@ -7,8 +7,8 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use actors::actor::actor_seed;
 use actors::rollout::{Collector, CollectorSettings};
-use learner::cli::ActorLaunch;
-use learner::transport::{ActorCommand, Transport, TransportError, TransportSettings};
+use learner::run::launch::ActorLaunch;
+use learner::run::transport::{ActorCommand, Transport, TransportError, TransportSettings};
 use shm_schema::rollout_chunk::{ChunkDims, ChunkLayout, carve};
 use sim::SimConfig;
 
@@ -88,7 +88,7 @@ fn start_with(
         max_policy_lag: u64::MAX,
         actor_command: ActorCommand {
             program: env!("CARGO_BIN_EXE_relform-under-test").into(),
-            args: l.to_args(),
+            args: l.to_args().unwrap(),
         },
     };
     (Transport::start(settings).unwrap(), l, reference)
@@ -362,7 +362,7 @@ fn a_second_learner_with_the_same_run_id_is_refused() {
         max_policy_lag: u64::MAX,
         actor_command: ActorCommand {
             program: env!("CARGO_BIN_EXE_relform-under-test").into(),
-            args: l.to_args(),
+            args: l.to_args().unwrap(),
         },
     };
     let err = Transport::start(settings)

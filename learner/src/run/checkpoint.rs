@@ -19,13 +19,14 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use actors::policy::{ActorCritic, ParamSet};
+use actors::rollout::TeacherPolicy;
 use candle_core::Tensor;
 
-use crate::curriculum::Curriculum;
-use crate::mappo::Mappo;
-use crate::optim::Adam;
-use crate::popart::{NormalizerState, ValueNormalization};
-use crate::run_config::RunConfig;
+use crate::algo::curriculum::Curriculum;
+use crate::algo::mappo::Mappo;
+use crate::algo::optim::Adam;
+use crate::algo::popart::{NormalizerState, ValueNormalization};
+use crate::run::config::RunConfig;
 
 /// Version of the checkpoint format.
 pub const FORMAT: u32 = 1;
@@ -217,6 +218,19 @@ impl Checkpoint {
         Ok(net)
     }
 
+    /// The actors' copy of this checkpoint as a distillation teacher.
+    pub fn teacher_policy(&self) -> anyhow::Result<TeacherPolicy> {
+        let net = self.network()?;
+        let mut params = vec![0.0; net.params.len()];
+        net.params.write_flat(&mut params)?;
+        Ok(TeacherPolicy {
+            agents: self.config.sim.agents,
+            config: self.config.sim.clone(),
+            per_agent_policies: self.config.mappo.per_agent_policies,
+            params,
+        })
+    }
+
     /// Copies the parameters into `params`; a missing or differently shaped tensor is an error
     /// naming it.
     pub fn load_params(&self, params: &ParamSet) -> anyhow::Result<()> {
@@ -325,9 +339,9 @@ pub fn network_for(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::curriculum::CurriculumPlan;
-    use crate::mappo::MappoConfig;
-    use crate::run_config::RolloutConfig;
+    use crate::algo::curriculum::CurriculumPlan;
+    use crate::algo::mappo::MappoConfig;
+    use crate::run::config::RolloutConfig;
     use rand::SeedableRng;
 
     fn run_config(sim: sim::SimConfig) -> RunConfig {
@@ -340,6 +354,8 @@ mod tests {
             mappo: MappoConfig::default(),
             sim,
             init_from: None,
+            teachers: Vec::new(),
+            distill: None,
         }
     }
 

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use shm_schema::rollout_chunk::EpisodeRecord;
 
-use crate::mappo::UpdateTiming;
+use crate::algo::mappo::UpdateTiming;
 
 /// Means over the episodes that finished in one iteration (all `None` when none did).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -119,7 +119,7 @@ impl MetricsWriter {
         if torn > 0 {
             tracing::warn!(lines = torn, path = %path.display(), "dropped unreadable metrics lines");
         }
-        crate::checkpoint::write_atomically(path, kept.as_bytes())?;
+        crate::run::checkpoint::write_atomically(path, kept.as_bytes())?;
         let file = std::fs::OpenOptions::new().append(true).open(path)?;
         Ok(MetricsWriter {
             file: std::io::BufWriter::new(file),

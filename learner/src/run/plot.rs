@@ -19,7 +19,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use plotters::prelude::*;
 use plotters::style::{FontStyle, register_font};
 
-const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
 const SIZE: (u32, u32) = (1000, 600);
 const COLORS: [RGBColor; 4] = [
     RGBColor(31, 119, 180),

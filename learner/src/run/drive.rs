@@ -1,4 +1,4 @@
-//! `relform drive`: the one-vehicle runtime of [`actors::drive`] on a trained policy, reading
+//! What `relform drive` runs: the one-vehicle runtime of [`actors::drive`] on a trained policy, reading
 //! observation messages on stdin (or UDP) and writing commands (docs/DEPLOY.md); and the
 //! hardware-in-the-loop stand-in, in which the simulator plays the cars — one `relform drive`
 //! process per car, sent that car's observations and obeyed — so that a test can show the
@@ -7,7 +7,7 @@
 use anyhow::{Context, bail};
 use std::io::{BufRead, BufReader, Write};
 use std::net::UdpSocket;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::Arc;
 
@@ -18,10 +18,26 @@ use sim::trace::TraceWriter;
 use sim::world::StepOutcome;
 use sim::{EpisodeStats, SimConfig, World, WorldParams};
 
-use crate::checkpoint::Checkpoint;
-use crate::cli::DriveArgs;
+use crate::run::checkpoint::Checkpoint;
 
-pub fn run(args: &DriveArgs) -> anyhow::Result<()> {
+/// One vehicle's runtime, as `relform drive` runs it.
+#[derive(Debug, Clone)]
+pub struct Drive {
+    /// A run directory or a checkpoint file of a formation policy.
+    pub checkpoint: PathBuf,
+    /// This vehicle's agent slot (0-based), the index the policy was trained with.
+    pub agent: usize,
+    /// Seconds between decisions, on the messages' `time` (default: the training scenario's
+    /// decision period).
+    pub period_s: Option<f64>,
+    /// Seed of the action sampling; `None` takes the most probable action.
+    pub sampling_seed: Option<u64>,
+    /// Datagrams on this UDP address instead of stdin and stdout.
+    pub udp: Option<String>,
+}
+
+/// Runs the vehicle until its input ends.
+pub fn drive(args: &Drive) -> anyhow::Result<()> {
     let ckpt = Checkpoint::load(&args.checkpoint)?;
     let task = ckpt.config.sim.scenario.task;
     if task != Task::Formation {
@@ -36,7 +52,7 @@ pub fn run(args: &DriveArgs) -> anyhow::Result<()> {
         &ckpt.config.sim,
         args.agent,
         args.period_s,
-        (!args.greedy).then_some(args.seed),
+        args.sampling_seed,
     )?;
     match &args.udp {
         Some(address) => {

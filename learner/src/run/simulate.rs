@@ -1,4 +1,4 @@
-//! `relform sim`: episodes under a controller, written as a trace and pictures.
+//! What `relform sim` runs: episodes under a controller, written as a trace and pictures.
 
 use anyhow::{Context, bail};
 use std::sync::Arc;
@@ -7,41 +7,35 @@ use actors::RandomController;
 use actors::baselines::{FuzzyController, MpcController};
 use sim::render::{GifRecorder, save_frame};
 use sim::trace::TraceWriter;
-use sim::{Controller, SimConfig, World, WorldParams, run_episode};
+use sim::{Controller, World, WorldParams, run_episode};
+use std::path::PathBuf;
 
-use crate::cli::SimArgs;
+use crate::run::scenario::{gif_timing, load_config};
 
-/// Loads the configuration of `path` (validated), or the defaults, with an optional level.
-pub(crate) fn load_config(
-    path: Option<&std::path::Path>,
-    level: Option<usize>,
-) -> anyhow::Result<SimConfig> {
-    let mut config = match path {
-        Some(p) => SimConfig::from_file(p)?,
-        None => SimConfig::default(),
-    };
-    if let Some(level) = level {
-        config.scenario.level = level;
-        config.validate()?;
-    }
-    Ok(config)
+/// Episodes of a scenario under a classic controller, as `relform sim` runs them.
+#[derive(Debug, Clone)]
+pub struct Simulation {
+    /// Scenario configuration (TOML); without it the built-in defaults.
+    pub config: Option<PathBuf>,
+    /// Curriculum level (overrides the configuration's `scenario.level`).
+    pub level: Option<usize>,
+    /// Who decides the actions: `random`, `mpc` or `fuzzy`.
+    pub controller: String,
+    pub episodes: u64,
+    /// Seed of the first episode; episode k uses seed + k.
+    pub seed: u64,
+    /// Where to write the JSON-lines trace (docs/TRACE.md).
+    pub trace: PathBuf,
+    /// Animated GIF of the first episode.
+    pub render: Option<PathBuf>,
+    /// Draw every k-th step into the GIF (default: at most 100 frames an episode).
+    pub render_every: Option<u32>,
+    /// A single frame (SVG or PNG by extension) of the first episode's last step.
+    pub frame: Option<PathBuf>,
 }
 
-/// Frames of an episode's GIF unless `--render-every` says otherwise.
-const MAX_GIF_FRAMES: u32 = 100;
-
-/// (draw every k-th step, milliseconds per frame) of a GIF of `world`'s episodes that plays in
-/// real time: every `render_every` steps, or so that an episode has at most 100 frames.
-pub(crate) fn gif_timing(world: &World, render_every: Option<u32>) -> (u32, u32) {
-    let episode_length = world.params().config().scenario.episode_length;
-    let every = render_every
-        .unwrap_or(episode_length.div_ceil(MAX_GIF_FRAMES))
-        .max(1);
-    let frame_ms = (world.params().kinematics.dt * every as f32 * 1000.0) as u32;
-    (every, frame_ms)
-}
-
-pub(crate) fn run(args: &SimArgs) -> anyhow::Result<()> {
+/// Runs the episodes; prints each one's statistics as a JSON line.
+pub fn simulate(args: &Simulation) -> anyhow::Result<()> {
     let config = load_config(args.config.as_deref(), args.level)?;
     let mut controller: Box<dyn Controller> = match args.controller.as_str() {
         "random" => Box::new(RandomController::new(args.seed)),

@@ -1,4 +1,4 @@
-//! `relform train`: the training loop (DESIGN.md "Data flow").
+//! The training loop of `relform train` (DESIGN.md "Data flow").
 //!
 //! Each iteration: collect every actor's chunks from shared memory → MAPPO update (`mappo`) →
 //! publish the new weights → curriculum controller (`curriculum`) → one metrics line
@@ -20,49 +20,71 @@ use rand_pcg::Pcg64Mcg;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use actors::policy::HIDDEN;
 use shm_schema::control::Mode;
-use shm_schema::rollout_chunk::{ChunkDims, EpisodeRecord};
+use shm_schema::rollout_chunk::EpisodeRecord;
 
-use crate::checkpoint::{self, Checkpoint, TrainerState};
-use crate::cli::{ActorLaunch, TrainArgs};
-use crate::curriculum::{Curriculum, CurriculumPlan, MAX_LEVEL};
-use crate::mappo::{Mappo, MappoConfig};
-use crate::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
-use crate::run_config::{RolloutConfig, RolloutMode, RunConfig, TrainFile, cores};
-use crate::simulate::load_config;
-use crate::transport::{ActorCommand, Transport, TransportSettings};
+use crate::algo::curriculum::{Curriculum, MAX_LEVEL};
+use crate::algo::mappo::Mappo;
+use crate::run::checkpoint::{self, Checkpoint, TrainerState};
+use crate::run::config::{RolloutMode, RunConfig, cores};
+use crate::run::launch::{
+    ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, chunk_dims, max_episodes, publish_network,
+    run_id, set_network_threads, start_actors,
+};
+use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
+use crate::run::transport::Transport;
 
 /// The default budget of `relform train`.
 pub const DEFAULT_TOTAL_ENV_STEPS: u64 = 10_000_000;
 /// The default checkpoint cadence, in iterations.
 pub const DEFAULT_CHECKPOINT_EVERY: u64 = 10;
-/// How long an iteration may wait for chunks without any arriving.
-const COLLECT_TIMEOUT: Duration = Duration::from_secs(300);
-/// How long stopping actors get before they are killed.
-const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
-/// Runs `relform train`.
-pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
-    let (config, resumed, run_dir) = match &args.resume {
-        Some(dir) => {
-            let ckpt = Checkpoint::load(dir)?;
+/// Where a training session starts.
+#[derive(Debug, Clone)]
+pub enum TrainStart {
+    /// A new run of `config` in `run_dir`, which must not hold a run yet.
+    Fresh { config: RunConfig, run_dir: PathBuf },
+    /// The run in `from` (a run directory or its checkpoint file), with a new budget if given.
+    Resume {
+        from: PathBuf,
+        total_env_steps: Option<u64>,
+    },
+}
+
+/// A training session: where it starts and how it runs on this machine.
+#[derive(Debug, Clone)]
+pub struct TrainSession {
+    pub start: TrainStart,
+    /// Learner threads (default: 2 in sync mode, where the actors are idle during the update,
+    /// 1 on a one-core machine; 1 in async mode, where they are not).
+    pub threads: Option<usize>,
+    pub show_progress: bool,
+}
+
+/// Trains until the budget is spent or Ctrl-C; the checkpoint, `config.toml` and
+/// `metrics.jsonl` are in the run directory.
+pub fn train(session: TrainSession) -> anyhow::Result<()> {
+    let (config, resumed, init, run_dir) = match session.start {
+        TrainStart::Resume {
+            from,
+            total_env_steps,
+        } => {
+            let ckpt = Checkpoint::load(&from)?;
             let mut config = ckpt.config.clone();
-            if let Some(total) = args.total_env_steps {
+            if let Some(total) = total_env_steps {
                 config.total_env_steps = total;
             }
             // A run directory, or the checkpoint file inside one.
-            let run_dir = if dir.is_file() {
-                dir.parent().unwrap_or(Path::new(".")).to_path_buf()
+            let run_dir = if from.is_file() {
+                from.parent().unwrap_or(Path::new(".")).to_path_buf()
             } else {
-                dir.clone()
+                from
             };
-            (config, Some(ckpt), run_dir)
+            (config, Some(ckpt), None, run_dir)
         }
-        None => {
-            let run_dir = args.run_dir.clone();
+        TrainStart::Fresh { config, run_dir } => {
             if checkpoint::resolve(&run_dir).is_file() {
                 bail!(
                     "{} already holds a run (its checkpoint exists): continue it with `relform train --resume {}`, or pick another --run-dir",
@@ -70,77 +92,22 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                     run_dir.display()
                 );
             }
-            (fresh_config(args)?, None, run_dir)
+            config.validate()?;
+            let init = config
+                .init_from
+                .as_deref()
+                .map(|p| Checkpoint::load(Path::new(p)))
+                .transpose()?;
+            (config, None, init, run_dir)
         }
     };
-    let init = args
-        .init_from
-        .as_deref()
-        .map(Checkpoint::load)
-        .transpose()?;
-    set_network_threads(args.threads.unwrap_or(match config.rollout.mode {
+    set_network_threads(session.threads.unwrap_or(match config.rollout.mode {
         RolloutMode::Sync => cores().min(2),
         RolloutMode::Async => 1,
     }));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     std::fs::write(run_dir.join("config.toml"), config.to_toml()?)?;
-    Trainer::new(config, resumed, init, run_dir, !args.no_progress)?.train()
-}
-
-/// The learner's threads: rayon's pool, in which the actor's and the critic's halves of each
-/// minibatch step run side by side (`mappo`). candle's own pools stay at one thread, so the two
-/// halves do not oversubscribe the cores. Both pools read these at first use: set them before.
-pub(crate) fn set_network_threads(threads: usize) {
-    // SAFETY: called before this process starts any thread (loading configurations and
-    // checkpoints starts none).
-    unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
-}
-
-/// The run configuration of a new run: defaults, then the files, then the flags.
-fn fresh_config(args: &TrainArgs) -> anyhow::Result<RunConfig> {
-    let mut sim = load_config(args.config.as_deref(), args.level)?;
-    let file = match &args.train_config {
-        Some(p) => TrainFile::from_file(p)?,
-        None => TrainFile::default(),
-    };
-    let mut rollout: RolloutConfig = file.rollout;
-    if let Some(a) = args.actors {
-        rollout.actors = a;
-    }
-    if let Some(e) = args.envs_per_actor {
-        rollout.envs_per_actor = e;
-    }
-    if args.r#async {
-        rollout.mode = RolloutMode::Async;
-    }
-    let curriculum = match (&args.curriculum, file.curriculum) {
-        (Some(text), _) => CurriculumPlan::parse(text).map_err(anyhow::Error::msg)?,
-        (None, Some(plan)) => plan,
-        (None, None) => CurriculumPlan::default(),
-    };
-    if let CurriculumPlan::Fixed(schedule) = &curriculum {
-        sim.scenario.level = schedule[0].0;
-    }
-    let mut mappo: MappoConfig = file.mappo;
-    mappo.per_agent_policies |= args.per_agent_policies;
-    let config = RunConfig {
-        seed: args.seed,
-        total_env_steps: args.total_env_steps.unwrap_or(DEFAULT_TOTAL_ENV_STEPS),
-        checkpoint_every: args.checkpoint_every,
-        rollout,
-        curriculum,
-        mappo,
-        sim,
-        init_from: args
-            .init_from
-            .as_ref()
-            .map(|p| checkpoint::resolve(p).display().to_string()),
-    };
-    config.validate()?;
-    Ok(config)
+    Trainer::new(config, resumed, init, run_dir, session.show_progress)?.train()
 }
 
 /// A training run in progress.
@@ -242,23 +209,6 @@ impl Trainer {
         Ok(trainer)
     }
 
-    fn dims(&self) -> ChunkDims {
-        let shape = self.mappo.net.shape;
-        let r = &self.config.rollout;
-        let slots = self.config.sim.slots();
-        ChunkDims {
-            steps: r.chunk_steps as u32,
-            envs: r.envs_per_actor as u32,
-            slots: slots as u32,
-            obs_width: shape.obs_width as u32,
-            shared_width: shape.shared_width as u32,
-            actions: shape.actions as u32,
-            hidden: HIDDEN as u32,
-            max_episodes: max_episodes(r) as u32,
-            flags: 0,
-        }
-    }
-
     fn start_transport(&self) -> anyhow::Result<Transport> {
         let r = &self.config.rollout;
         let launch = ActorLaunch {
@@ -278,30 +228,21 @@ impl Trainer {
             student_drives: false,
             teacher_temperature: 1.0,
         };
-        let transport = Transport::start(TransportSettings {
-            run_id: launch.run_id,
-            actors: r.actors,
-            dims: self.dims(),
-            params: self.mappo.net.params.len(),
-            normalizer: actors::policy::ValueScale::FLOATS,
-            buffer_per_actor: r.chunks_per_actor + 1,
-            max_policy_lag: match r.mode {
-                RolloutMode::Sync => 0,
-                RolloutMode::Async => 1,
-            },
-            actor_command: ActorCommand {
-                program: std::env::current_exe()?,
-                args: launch.to_args(),
-            },
-        })?;
-        Ok(transport)
+        let dims = chunk_dims(&self.mappo.net, r, self.config.sim.slots(), 0);
+        let max_policy_lag = match r.mode {
+            RolloutMode::Sync => 0,
+            RolloutMode::Async => 1,
+        };
+        start_actors(&launch, r, dims, &self.mappo.net, max_policy_lag)
     }
 
     fn publish(&self, transport: &mut Transport) -> anyhow::Result<()> {
-        let mut params = vec![0.0; self.mappo.net.params.len()];
-        self.mappo.net.params.write_flat(&mut params)?;
-        transport.publish_weights(self.version, &params, &self.mappo.normalizer_section())?;
-        Ok(())
+        publish_network(
+            transport,
+            self.version,
+            &self.mappo.net,
+            &self.mappo.normalizer_section(),
+        )
     }
 
     fn train(mut self) -> anyhow::Result<()> {
@@ -497,20 +438,6 @@ impl Trainer {
             &state,
         )
     }
-}
-
-/// Episode records a chunk can carry: two per environment (an episode lasts at least a step,
-/// and records beyond this wait for the next chunk, so none is lost).
-fn max_episodes(r: &RolloutConfig) -> usize {
-    2 * r.envs_per_actor
-}
-
-/// A run id no other run on this machine is using (the transport refuses one in use).
-pub(crate) fn run_id() -> u64 {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64);
-    sim::vec_env::episode_seed(nanos, std::process::id() as usize, 0)
 }
 
 fn progress_bar(total: u64, show: bool) -> ProgressBar {

@@ -29,10 +29,11 @@ use std::time::Instant;
 use actors::policy::{ActorCritic, log_softmax};
 use shm_schema::rollout_chunk::ChunkView;
 
-use crate::gae;
-use crate::optim::{Adam, AdamConfig, clip_factor, gradient_norm};
-use crate::popart::{ValueNormalization, ValueNormalizer};
-use crate::sequences::{Network, SequenceLayout, episode_masks, start_states};
+use crate::algo::error::ConfigError;
+use crate::algo::gae;
+use crate::algo::optim::{Adam, AdamConfig, clip_factor, gradient_norm};
+use crate::algo::popart::{ValueNormalization, ValueNormalizer};
+use crate::algo::sequences::{Network, SequenceLayout, episode_masks, start_states};
 
 /// The hyperparameters of MAPPO. Defaults: the paper (§IV-A) where it states a value, otherwise
 /// the MAPPO reference implementation's (`on-policy`, `config.py`).
@@ -110,9 +111,14 @@ impl Default for MappoConfig {
 
 impl MappoConfig {
     /// Refuses values outside their domain, naming the field.
-    pub fn validate(&self, chunk_steps: usize) -> Result<(), String> {
-        let bad =
-            |field: &str, value: String, why: &str| Err(format!("mappo.{field} = {value}: {why}"));
+    pub fn validate(&self, chunk_steps: usize) -> Result<(), ConfigError> {
+        let bad = |field: &str, value: String, why: &str| {
+            Err(ConfigError::out_of_range(
+                format!("mappo.{field}"),
+                value,
+                why,
+            ))
+        };
         let unit = |x: f32| (0.0..=1.0).contains(&x);
         if !unit(self.gamma) {
             return bad("gamma", self.gamma.to_string(), "must be in [0, 1]");

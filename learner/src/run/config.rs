@@ -8,8 +8,10 @@ use std::path::Path;
 
 use sim::SimConfig;
 
-use crate::curriculum::CurriculumPlan;
-use crate::mappo::MappoConfig;
+use crate::algo::curriculum::CurriculumPlan;
+use crate::algo::distill::DistillConfig;
+use crate::algo::error::ConfigError;
+use crate::algo::mappo::MappoConfig;
 
 /// How actors and the learner take turns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -63,7 +65,7 @@ impl RolloutConfig {
         (self.actors * self.chunks_per_actor * self.envs_per_actor * self.chunk_steps) as u64
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         for (field, value) in [
             ("actors", self.actors),
             ("envs_per_actor", self.envs_per_actor),
@@ -72,7 +74,11 @@ impl RolloutConfig {
             ("sim_threads", self.sim_threads),
         ] {
             if value == 0 {
-                return Err(format!("rollout.{field} = 0: must be ≥ 1"));
+                return Err(ConfigError::out_of_range(
+                    format!("rollout.{field}"),
+                    0,
+                    "must be ≥ 1",
+                ));
             }
         }
         Ok(())
@@ -96,6 +102,21 @@ pub struct RunConfig {
     /// The checkpoint the networks started from (`--init-from`), if not freshly initialized.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<String>,
+    /// A distillation run's teachers (run directories or checkpoints, one per team size).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub teachers: Vec<String>,
+    /// A distillation run's settings (`[distill]`); absent in a training run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distill: Option<DistillConfig>,
+}
+
+/// Why a run configuration is refused: a scenario value, or a learner setting, by name.
+#[derive(Debug, thiserror::Error)]
+pub enum RunConfigError {
+    #[error(transparent)]
+    Scenario(#[from] sim::Error),
+    #[error(transparent)]
+    Setting(#[from] ConfigError),
 }
 
 /// The training settings a `--train-config` file may give (every key optional).
@@ -117,19 +138,18 @@ impl TrainFile {
 
 impl RunConfig {
     /// Checks every part, naming the offending field.
-    pub fn validate(&self) -> anyhow::Result<()> {
+    pub fn validate(&self) -> Result<(), RunConfigError> {
         self.sim.validate()?;
-        self.rollout.validate().map_err(anyhow::Error::msg)?;
+        self.rollout.validate()?;
         self.curriculum
-            .validate(self.sim.curriculum.densities.len())
-            .map_err(anyhow::Error::msg)?;
-        self.mappo
-            .validate(self.rollout.chunk_steps)
-            .map_err(anyhow::Error::msg)?;
-        anyhow::ensure!(
-            self.checkpoint_every >= 1,
-            "checkpoint_every = 0: must be ≥ 1"
-        );
+            .validate(self.sim.curriculum.densities.len())?;
+        self.mappo.validate(self.rollout.chunk_steps)?;
+        if let Some(distill) = &self.distill {
+            distill.validate(self.rollout.chunk_steps)?;
+        }
+        if self.checkpoint_every == 0 {
+            return Err(ConfigError::out_of_range("checkpoint_every", 0, "must be ≥ 1").into());
+        }
         Ok(())
     }
 

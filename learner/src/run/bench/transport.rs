@@ -6,7 +6,6 @@
 //! the same. Then, in a real rollout, the share of an actor's time spent in transport and its
 //! agent-steps per second with inference included.
 
-use clap::Args;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use serde::Serialize;
@@ -22,39 +21,30 @@ use std::time::{Duration, Instant};
 use actors::rollout::{Collector, CollectorSettings};
 use shm_schema::rollout_chunk::{ChunkHeader, ChunkLayout, carve};
 
-/// Options of `relform bench transport`.
-#[derive(Args, Debug, Clone)]
-pub struct TransportBenchArgs {
+/// What is measured by `relform bench transport`.
+#[derive(Debug, Clone)]
+pub struct TransportBench {
     /// Comma-separated chunk sizes in bytes.
-    #[arg(long, value_delimiter = ',', default_value = "65536,4194304")]
     pub chunk_bytes: Vec<usize>,
     /// Comma-separated numbers of producer processes.
-    #[arg(long, value_delimiter = ',', default_value = "1,4")]
     pub actors: Vec<usize>,
     /// Seconds measured per figure (after a warm-up of a quarter of it).
-    #[arg(long, default_value_t = 2.0)]
     pub seconds: f64,
     /// Environments of the rollout measurement's actor (4 agents each, the default scenario).
-    #[arg(long, default_value_t = 64)]
     pub rollout_envs: usize,
     /// Only the rollout measurement, in this process (how `bench transport` runs it: in a
     /// process started with an actor's environment, `actors::actor::PROCESS_ENV`).
-    #[arg(long, hide = true)]
     pub rollout_only: bool,
 }
 
-/// Options of the hidden `relform bench transport-producer`.
-#[derive(Args, Debug, Clone)]
-pub struct ProducerArgs {
-    #[arg(long)]
+/// What is measured by the hidden `relform bench transport-producer`.
+#[derive(Debug, Clone)]
+pub struct Producer {
     pub transport: String,
     /// iceoryx2 service name, or Unix socket path.
-    #[arg(long)]
     pub name: String,
-    #[arg(long)]
     pub bytes: usize,
     /// Seconds to produce for.
-    #[arg(long)]
     pub seconds: f64,
 }
 
@@ -94,7 +84,7 @@ impl Line {
 
 const BENCH_BUFFER: usize = 4;
 
-pub fn transport(args: &TransportBenchArgs) -> anyhow::Result<()> {
+pub fn transport(args: &TransportBench) -> anyhow::Result<()> {
     set_log_level_from_env_or(LogLevel::Error);
     if args.rollout_only {
         println!("{}", serde_json::to_string(&rollout(args)?)?);
@@ -268,7 +258,7 @@ fn socket_pair(bytes: usize, actors: usize, seconds: f64) -> anyhow::Result<Line
 }
 
 /// A producer process: writes every byte of every chunk, as fast as the consumer takes them.
-pub fn producer(args: &ProducerArgs) -> anyhow::Result<()> {
+pub fn producer(args: &Producer) -> anyhow::Result<()> {
     set_log_level_from_env_or(LogLevel::Error);
     let deadline = Instant::now() + Duration::from_secs_f64(args.seconds);
     let mut k = 0u8;
@@ -323,7 +313,7 @@ pub fn producer(args: &ProducerArgs) -> anyhow::Result<()> {
 
 /// One actor's real rollout loop over iceoryx2 (in this process, the chunk consumed here too):
 /// the share of time spent loaning, sending and receiving, and agent-steps per second.
-fn rollout(args: &TransportBenchArgs) -> anyhow::Result<Line> {
+fn rollout(args: &TransportBench) -> anyhow::Result<Line> {
     let settings = CollectorSettings {
         config: sim::SimConfig::default(),
         envs: args.rollout_envs,

@@ -13,6 +13,8 @@
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
+use crate::algo::error::ConfigError;
+
 /// The highest curriculum level.
 pub const MAX_LEVEL: usize = 4;
 
@@ -60,21 +62,25 @@ impl Default for CurriculumPlan {
 impl CurriculumPlan {
     /// Parses `adaptive` or a fixed schedule `0:2M,1:500k,2:1500000` (k and M multiply by 10³ and
     /// 10⁶).
-    pub fn parse(text: &str) -> Result<Self, String> {
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
         if text == "adaptive" {
             return Ok(CurriculumPlan::default());
         }
         let mut schedule = Vec::new();
         for item in text.split(',') {
             let (level, steps) = item.split_once(':').ok_or_else(|| {
-                format!("--curriculum: `{item}` is not `level:steps` (or use `adaptive`)")
+                ConfigError::unparsable("--curriculum", item, "`level:steps` (or use `adaptive`)")
             })?;
             let level: usize = level
                 .trim()
                 .parse()
-                .map_err(|_| format!("--curriculum: level `{level}` is not a number"))?;
+                .map_err(|_| ConfigError::unparsable("--curriculum", level, "a level number"))?;
             if level > MAX_LEVEL {
-                return Err(format!("--curriculum: level {level} is above {MAX_LEVEL}"));
+                return Err(ConfigError::out_of_range(
+                    "--curriculum level",
+                    level,
+                    format!("must be at most {MAX_LEVEL}"),
+                ));
             }
             schedule.push((level, parse_steps(steps.trim())?));
         }
@@ -82,12 +88,14 @@ impl CurriculumPlan {
     }
 
     /// Checks the plan against a scenario with `levels` curriculum levels (its densities).
-    pub fn validate(&self, levels: usize) -> Result<(), String> {
+    pub fn validate(&self, levels: usize) -> Result<(), ConfigError> {
         let top = levels.min(MAX_LEVEL + 1).saturating_sub(1);
         let fits = |level: usize, field: &str| {
             if level > top {
-                Err(format!(
-                    "curriculum {field} = {level}: the scenario's levels are 0–{top} (curriculum.densities)"
+                Err(ConfigError::out_of_range(
+                    format!("curriculum.{field}"),
+                    level,
+                    format!("the scenario's levels are 0–{top} (curriculum.densities)"),
                 ))
             } else {
                 Ok(())
@@ -95,36 +103,47 @@ impl CurriculumPlan {
         };
         match self {
             CurriculumPlan::Adaptive(r) => {
-                fits(r.max_level, "max_level")?;
+                fits(r.max_level, "adaptive.max_level")?;
                 if !(r.epsilon.is_finite()) {
-                    return Err(format!(
-                        "curriculum epsilon = {}: must be finite",
-                        r.epsilon
+                    return Err(ConfigError::out_of_range(
+                        "curriculum.adaptive.epsilon",
+                        r.epsilon,
+                        "must be finite",
                     ));
                 }
                 if r.window == 0 {
-                    return Err("curriculum window = 0: must be ≥ 1".into());
+                    return Err(ConfigError::out_of_range(
+                        "curriculum.adaptive.window",
+                        0,
+                        "must be ≥ 1",
+                    ));
                 }
                 Ok(())
             }
-            CurriculumPlan::Fixed(s) if s.is_empty() => Err("curriculum schedule is empty".into()),
-            CurriculumPlan::Fixed(s) => s.iter().try_for_each(|&(level, _)| fits(level, "level")),
+            CurriculumPlan::Fixed(s) if s.is_empty() => Err(ConfigError::out_of_range(
+                "curriculum.fixed",
+                "[]",
+                "the schedule needs at least one (level, steps) pair",
+            )),
+            CurriculumPlan::Fixed(s) => s
+                .iter()
+                .try_for_each(|&(level, _)| fits(level, "fixed level")),
         }
     }
 }
 
 /// `2M`, `500k`, `1500000`.
-pub fn parse_steps(text: &str) -> Result<u64, String> {
+pub fn parse_steps(text: &str) -> Result<u64, ConfigError> {
+    let not_a_count =
+        || ConfigError::unparsable("step count", text, "a step count (e.g. 2M, 500k, 1500000)");
     let (digits, factor) = match text.chars().last() {
         Some('M' | 'm') => (&text[..text.len() - 1], 1e6),
         Some('k' | 'K') => (&text[..text.len() - 1], 1e3),
         _ => (text, 1.0),
     };
-    let value: f64 = digits
-        .parse()
-        .map_err(|_| format!("`{text}` is not a step count (e.g. 2M, 500k, 1500000)"))?;
+    let value: f64 = digits.parse().map_err(|_| not_a_count())?;
     if !(value >= 0.0 && value.is_finite()) {
-        return Err(format!("`{text}` is not a step count"));
+        return Err(not_a_count());
     }
     Ok((value * factor).round() as u64)
 }
@@ -243,16 +262,19 @@ mod tests {
         assert!(
             CurriculumPlan::parse("0-2M")
                 .unwrap_err()
+                .to_string()
                 .contains("`0-2M`")
         );
         assert!(
             CurriculumPlan::parse("7:1M")
                 .unwrap_err()
-                .contains("level 7")
+                .to_string()
+                .contains("level = 7")
         );
         assert!(
             CurriculumPlan::parse("1:lots")
                 .unwrap_err()
+                .to_string()
                 .contains("`lots`")
         );
     }
@@ -261,10 +283,22 @@ mod tests {
     fn a_plan_beyond_the_scenarios_levels_is_refused_by_name() {
         let fixed = CurriculumPlan::Fixed(vec![(0, 10), (4, 10)]);
         assert!(fixed.validate(5).is_ok());
-        let err = fixed.validate(3).unwrap_err();
+        let err = fixed.validate(3).unwrap_err().to_string();
         assert!(err.contains("level = 4") && err.contains("0–2"), "{err}");
-        let err = CurriculumPlan::default().validate(2).unwrap_err();
+        let err = CurriculumPlan::default()
+            .validate(2)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("max_level = 4"), "{err}");
+        let err = CurriculumPlan::Fixed(Vec::new()).validate(5).unwrap_err();
+        assert_eq!(
+            err,
+            ConfigError::out_of_range(
+                "curriculum.fixed",
+                "[]",
+                "the schedule needs at least one (level, steps) pair"
+            )
+        );
     }
 
     #[test]

@@ -1,6 +1,5 @@
 //! `relform bench sim`: vectorized simulator steps per second.
 
-use clap::Args;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::Serialize;
@@ -9,33 +8,26 @@ use std::time::{Duration, Instant};
 
 use sim::{StepBuffers, VecEnv, WorldParams};
 
-use super::WINDOWS;
-use crate::simulate::load_config;
+use crate::run::bench::WINDOWS;
+use crate::run::scenario::load_config;
 
-/// Options of `relform bench sim`.
-#[derive(Args, Debug, Clone)]
-pub struct SimBenchArgs {
+/// What is measured by `relform bench sim`.
+#[derive(Debug, Clone)]
+pub struct SimBench {
     /// Scenario configuration (TOML); default: the built-in MPE defaults.
-    #[arg(long)]
     pub config: Option<std::path::PathBuf>,
     /// Agents per env (overrides the configuration).
-    #[arg(long, default_value_t = 4)]
     pub agents: usize,
     /// Lidar rays (0: no lidar).
-    #[arg(long, default_value_t = 60)]
     pub rays: usize,
     /// Curriculum level (obstacle density).
-    #[arg(long, default_value_t = 3)]
     pub level: usize,
     /// Comma-separated numbers of envs.
-    #[arg(long, value_delimiter = ',', default_value = "1,64,1024,4096")]
     pub envs: Vec<usize>,
     /// Comma-separated thread counts.
-    #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub threads: Vec<usize>,
     /// Seconds of timed stepping per measurement (after a warm-up of a quarter of it), split
     /// into `WINDOWS` windows whose median is reported.
-    #[arg(long, default_value_t = 2.0)]
     pub seconds: f64,
 }
 
@@ -54,7 +46,7 @@ struct SimBenchLine {
 /// part of the measurement.
 const ACTION_ROWS: usize = 64;
 
-pub fn sim(args: &SimBenchArgs) -> anyhow::Result<()> {
+pub fn sim(args: &SimBench) -> anyhow::Result<()> {
     let mut config = load_config(args.config.as_deref(), Some(args.level))?;
     config.agents = args.agents;
     config.lidar.rays = args.rays;

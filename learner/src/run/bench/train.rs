@@ -7,7 +7,6 @@
 //! pays for start-up), read from its `metrics.jsonl`.
 
 use anyhow::{Context, bail};
-use clap::Args;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -15,30 +14,24 @@ use std::process::Command;
 use actors::policy::PolicyShape;
 use sim::WorldParams;
 
-use crate::mappo::UpdateTiming;
-use crate::metrics::{self, IterationMetrics};
-use crate::run_config::{RolloutConfig, RunConfig};
+use crate::algo::mappo::UpdateTiming;
+use crate::run::config::{RolloutConfig, RunConfig};
+use crate::run::metrics::{self, IterationMetrics};
 
-/// Options of `relform bench train`.
-#[derive(Args, Debug, Clone)]
-pub struct TrainBenchArgs {
+/// What is measured by `relform bench train`.
+#[derive(Debug, Clone)]
+pub struct TrainBench {
     /// Comma-separated numbers of actor processes.
-    #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub actors: Vec<usize>,
     /// Comma-separated learner thread counts (candle's pool).
-    #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub threads: Vec<usize>,
     /// Environments per actor (default: the training default).
-    #[arg(long)]
     pub envs_per_actor: Option<usize>,
     /// Iterations per configuration; the first is not counted.
-    #[arg(long, default_value_t = 6)]
     pub iterations: u64,
     /// Scenario configuration (TOML); default: the built-in MPE defaults (4 agents, square).
-    #[arg(long)]
     pub config: Option<PathBuf>,
     /// Actors collect with the previous policy while the learner trains (policy lag ≤ 1).
-    #[arg(long = "async")]
     pub r#async: bool,
 }
 
@@ -64,7 +57,7 @@ struct TrainBenchLine {
     timing: UpdateTiming,
 }
 
-pub fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
+pub fn train(args: &TrainBench) -> anyhow::Result<()> {
     if args.iterations < 2 {
         bail!(
             "--iterations {}: at least 2 (the first is not counted)",
@@ -88,7 +81,7 @@ pub fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
 fn run_one(
     exe: &Path,
     run_dir: &Path,
-    args: &TrainBenchArgs,
+    args: &TrainBench,
     actors: usize,
     threads: usize,
 ) -> anyhow::Result<TrainBenchLine> {

@@ -1,4 +1,4 @@
-//! `relform eval` and `relform render`: seeded episodes under any controller — a trained policy
+//! What `relform eval` and `relform render` run: seeded episodes under any controller — a trained policy
 //! (a run's checkpoint or a shipped model), the MPC or fuzzy baseline, or an RL leader-follower
 //! policy — through the one loop [`sim::run_episode`].
 //!
@@ -41,16 +41,16 @@ use sim::render::{GifRecorder, save_frame};
 use sim::trace::TraceWriter;
 use sim::{Controller, EpisodeStats, SimConfig, World, WorldParams, run_episode};
 
-use crate::checkpoint::Checkpoint;
-use crate::cli::{EvalArgs, RenderArgs};
-use crate::simulate::{gif_timing, load_config};
+use crate::run::checkpoint::Checkpoint;
+use crate::run::plot::{ComparisonCurves, plot_adaptation, plot_comparison};
+use crate::run::scenario::{gif_timing, load_config};
 
 /// The E/G under which a formation counts as converged.
 pub const CONVERGED: f64 = 0.05;
 /// Steps within which a team must be back under [`CONVERGED`] after a disconnection.
 pub const RECOVERY_WINDOW: usize = 60;
 /// The adaptation experiment's scenario (`--scenario adaptation`).
-const ADAPTATION_SCENARIO: &str = include_str!("../../configs/mpe-5-adaptation.toml");
+const ADAPTATION_SCENARIO: &str = include_str!("../../../configs/mpe-5-adaptation.toml");
 
 /// Which experiment `relform eval` and `relform render` run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -225,7 +225,7 @@ fn prepare(
             sim.scenario.leader_speed = trained.scenario.leader_speed;
             sim.observation = trained.observation.clone();
             // The scenario's own network shape first, so a mismatch names the tensor too.
-            crate::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
+            crate::run::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
                 .and_then(|fresh| ckpt.load_params(&fresh.params))
                 .and_then(|()| {
                     if trained.agents != sim.agents {
@@ -236,9 +236,9 @@ fn prepare(
                 .with_context(|| {
                     format!(
                         "controller `{spec}`: the scenario ({}) does not fit {} (trained with {})",
-                        crate::checkpoint::layout_description(&sim),
+                        crate::run::checkpoint::layout_description(&sim),
                         ckpt.path.display(),
-                        crate::checkpoint::layout_description(trained)
+                        crate::run::checkpoint::layout_description(trained)
                     )
                 })?;
             let net = ckpt.network()?;
@@ -431,22 +431,66 @@ impl EvalSummary {
     }
 }
 
-/// The controllers `--controller` names, or the policy of `--checkpoint`.
-fn specs(controllers: &[ControllerSpec], checkpoint: &Path) -> Vec<ControllerSpec> {
-    if controllers.is_empty() {
-        vec![ControllerSpec::Policy(checkpoint.to_path_buf())]
-    } else {
-        controllers.to_vec()
-    }
+/// Seeded episodes under one or more controllers, as `relform eval` runs them.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// Who drives, all on the same episodes (at least one).
+    pub controllers: Vec<ControllerSpec>,
+    /// Scenario to evaluate in (default: the first checkpoint's, else the built-in one).
+    pub config: Option<PathBuf>,
+    pub experiment: Experiment,
+    /// Number of agents (default: the scenario's).
+    pub agents: Option<usize>,
+    /// Curriculum level (default: the scenario's).
+    pub level: Option<usize>,
+    pub episodes: usize,
+    /// Episode k uses seed + k.
+    pub seed: u64,
+    /// The most probable action instead of sampling from the policy (seeded).
+    pub greedy: bool,
+    /// One JSON object per controller on stdout instead of tables.
+    pub json: bool,
+    /// Also write the Markdown table to this file.
+    pub markdown: Option<PathBuf>,
+    /// A PNG of mean E/G and navigation reward against the step, every controller on it.
+    pub plot: Option<PathBuf>,
+    /// Every episode as a JSON-lines trace (docs/TRACE.md); one controller only.
+    pub trace: Option<PathBuf>,
 }
 
-pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let specs = specs(&args.controller, &args.checkpoint);
+/// One episode under one controller written as a GIF, as `relform render` runs it.
+#[derive(Debug, Clone)]
+pub struct Rendering {
+    pub controller: ControllerSpec,
+    pub config: Option<PathBuf>,
+    pub experiment: Experiment,
+    pub level: Option<usize>,
+    /// The episode's seed.
+    pub seed: u64,
+    pub greedy: bool,
+    /// The GIF to write.
+    pub output: PathBuf,
+    /// Also a single frame (SVG or PNG by extension) of the episode's last step.
+    pub frame: Option<PathBuf>,
+    /// Draw every k-th step (default: at most 100 frames).
+    pub render_every: Option<u32>,
+}
+
+/// The policy shipped with the repository, which `relform eval` and `relform render` drive
+/// when no controller is named.
+pub const DEFAULT_MODEL: &str = "models/mpe-4-square.safetensors";
+
+/// Runs the episodes and reports them (tables, JSON lines, files).
+pub fn evaluate(args: &Evaluation) -> anyhow::Result<()> {
+    if args.controllers.is_empty() {
+        bail!("no controller to evaluate");
+    }
+    let specs = args.controllers.clone();
     let checkpoints = load_checkpoints(&specs)?;
     let scenario = shared_scenario(
         &checkpoints,
         args.config.as_deref(),
-        args.scenario,
+        args.experiment,
         args.agents,
         args.level,
     )?;
@@ -466,12 +510,12 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         let records: Vec<EpisodeRecord> = (0..args.episodes as u64)
             .map(|k| record_episode(p, args.seed + k, trace.as_mut()))
             .collect::<anyhow::Result<_>>()?;
-        curves.push(crate::plot::ComparisonCurves {
+        curves.push(ComparisonCurves {
             name: p.spec.label(),
             formation_error: mean_by_step(records.iter().map(|r| &r.formation_error[..])),
             progress: mean_by_step(records.iter().map(|r| &r.progress[..])),
         });
-        if args.scenario == Experiment::Adaptation {
+        if args.experiment == Experiment::Adaptation {
             let summary = AdaptationSummary::of(&p.spec, &records);
             if args.json {
                 println!("{}", serde_json::to_string(&summary)?);
@@ -488,7 +532,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if let Some(t) = trace {
         t.finish()?;
     }
-    let table = if args.scenario == Experiment::Adaptation {
+    let table = if args.experiment == Experiment::Adaptation {
         adaptation_table(&adaptations)
     } else {
         markdown_table(&summaries)
@@ -500,8 +544,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         std::fs::write(path, &table).with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.plot {
-        match args.scenario {
-            Experiment::Standard => crate::plot::plot_comparison(&curves, path)?,
+        match args.experiment {
+            Experiment::Standard => plot_comparison(&curves, path)?,
             Experiment::Adaptation => {
                 let events: Vec<f64> = scenario
                     .disconnection
@@ -509,7 +553,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
                     .iter()
                     .map(|d| d.step as f64)
                     .collect();
-                crate::plot::plot_adaptation(&curves, &events, CONVERGED, path)?
+                plot_adaptation(&curves, &events, CONVERGED, path)?
             }
         }
         eprintln!("wrote {}", path.display());
@@ -788,16 +832,14 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
     out
 }
 
-pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
-    let spec = args
-        .controller
-        .clone()
-        .unwrap_or_else(|| ControllerSpec::Policy(args.checkpoint.clone()));
+/// Drives the episode and writes the GIF (and the frame); prints the episode's statistics.
+pub fn render(args: &Rendering) -> anyhow::Result<()> {
+    let spec = args.controller.clone();
     let mut checkpoints = load_checkpoints(std::slice::from_ref(&spec))?;
     let scenario = shared_scenario(
         &checkpoints,
         args.config.as_deref(),
-        args.scenario,
+        args.experiment,
         None,
         args.level,
     )?;

@@ -1,0 +1,90 @@
+//! The `relform` command line: one file per command, each an argument struct that resolves its
+//! flags into the library's configuration types and calls [`crate::run`]; here, the dispatch.
+
+use clap::{Parser, Subcommand};
+use std::ffi::OsString;
+
+pub mod actor;
+pub mod bench;
+pub mod distill;
+pub mod drive;
+pub mod eval;
+pub mod export;
+pub mod plot;
+pub mod render;
+pub mod sim;
+pub mod train;
+
+use crate::run::transport::remove_idle_iceoryx2_files;
+
+/// relform: multi-agent formation and obstacle avoidance with MAPPO, on one workstation.
+#[derive(Parser, Debug)]
+#[command(name = "relform", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Train a formation policy with MAPPO (defaults: 4 agents in a square, MPE kinematics,
+    /// adaptive curriculum from level 0).
+    Train(train::TrainArgs),
+    /// Distill one student policy for several team sizes from teachers trained for each
+    /// (formation adaptation after disconnections, paper §III-B).
+    Distill(distill::DistillArgs),
+    /// Run seeded episodes under a trained policy or a baseline and print their metrics.
+    Eval(eval::EvalArgs),
+    /// Write a GIF of one episode driven by a trained policy or a baseline.
+    Render(render::RenderArgs),
+    /// Draw a run's training curves as PNG files.
+    Plot(plot::PlotArgs),
+    /// Write a run's policy without its optimizer state (for models/).
+    Export(export::ExportArgs),
+    /// Run episodes under a controller; write a JSON-lines trace and pictures.
+    Sim(sim::SimArgs),
+    /// Run one vehicle's policy: observation messages in (stdin or UDP), commands out
+    /// (docs/DEPLOY.md).
+    Drive(drive::DriveArgs),
+    /// Measure throughput; prints one JSON object per line.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+    /// One actor process (started by the learner, not by hand).
+    #[command(hide = true)]
+    Actor(actor::ActorArgs),
+}
+
+/// Parses `args` and runs the subcommand.
+pub fn run<I, T>(args: I) -> anyhow::Result<()>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<OsString> + Clone,
+{
+    init_logging();
+    let cli = Cli::parse_from(args);
+    let result = match cli.command {
+        Command::Train(args) => train::run(args),
+        Command::Distill(args) => distill::run(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Render(args) => render::run(args),
+        Command::Plot(args) => plot::run(args),
+        Command::Export(args) => export::run(args),
+        Command::Sim(args) => sim::run(args),
+        Command::Drive(args) => drive::run(args),
+        Command::Bench(command) => bench::run(command),
+        Command::Actor(args) => actor::run(args),
+    };
+    // The last iceoryx2 process of a run leaves /dev/shm as it found it.
+    remove_idle_iceoryx2_files();
+    result
+}
+
+/// Logs to stderr, filtered by `RELFORM_LOG` (e.g. `RELFORM_LOG=debug`; default: info).
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("RELFORM_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}

@@ -1,0 +1,211 @@
+//! Starting a run's actor processes and the receiving transport, for training and distillation
+//! alike (DESIGN.md "Data flow": the learner's side of the wiring).
+//!
+//! An [`ActorLaunch`] is what every actor of a run shares; the learner hands it to each actor it
+//! spawns as one JSON argument (`relform actor --launch JSON --actor-id k`), and the actor turns
+//! it back into its [`ActorSettings`]. [`start_actors`] creates the run's services and spawns the
+//! actors; [`publish_network`] sends a network's weights to them.
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+use std::ffi::OsString;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use actors::actor::{ActorSettings, actor_seed};
+use actors::policy::{ActorCritic, HIDDEN, ValueScale};
+use actors::rollout::{Behaviour, CollectorSettings, DistillSettings};
+use shm_schema::rollout_chunk::ChunkDims;
+use sim::SimConfig;
+
+use crate::run::checkpoint::Checkpoint;
+use crate::run::config::RolloutConfig;
+use crate::run::transport::{ActorCommand, Transport, TransportSettings};
+
+/// How long an iteration may wait for chunks without any arriving, and how long a blocked
+/// actor's send may wait before it gives up.
+pub const COLLECT_TIMEOUT: Duration = Duration::from_secs(300);
+/// How long stopping actors get before they are killed.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
+/// What every actor of a run shares.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorLaunch {
+    /// The run's id (scopes every shared-memory service).
+    pub run_id: u64,
+    /// The scenario as TOML text.
+    pub config_toml: String,
+    /// Environments per actor.
+    pub envs: usize,
+    /// Decision steps per chunk.
+    pub steps: usize,
+    /// Episode records per chunk.
+    pub max_episodes: usize,
+    /// The run's seed; each actor derives its own from it and its id.
+    pub seed: u64,
+    /// Threads stepping an actor's environments.
+    pub sim_threads: usize,
+    /// Seed of the initial network.
+    pub policy_seed: u64,
+    /// Separated per-agent policies instead of one shared.
+    pub per_agent_policies: bool,
+    /// Sync mode: chunks per policy version before waiting for the next one.
+    pub chunks_per_version: Option<u64>,
+    /// Seconds a blocked send may wait before the actor gives up.
+    pub backpressure_timeout_s: f64,
+    /// Distillation: every teacher's checkpoint; actor k collects with the team size of
+    /// teacher k mod T (`actors::rollout`).
+    pub teacher: Vec<PathBuf>,
+    /// Distillation: the student drives instead of the teacher.
+    pub student_drives: bool,
+    /// Distillation: teacher temperature τ.
+    pub teacher_temperature: f32,
+}
+
+impl ActorLaunch {
+    /// The command line (after the program name) of `relform actor`, without the actor id the
+    /// transport appends.
+    pub fn to_args(&self) -> anyhow::Result<Vec<OsString>> {
+        let json = serde_json::to_string(self).context("writing the actor launch as JSON")?;
+        Ok(vec!["actor".into(), "--launch".into(), json.into()])
+    }
+
+    /// The launch that [`ActorLaunch::to_args`] wrote.
+    pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
+        serde_json::from_str(text)
+    }
+
+    /// The settings of actor `actor_id`.
+    pub fn actor_settings(&self, actor_id: u32) -> anyhow::Result<ActorSettings> {
+        Ok(ActorSettings {
+            run_id: self.run_id,
+            actor_id,
+            collector: self.collector(actor_id)?,
+            policy_seed: self.policy_seed,
+            chunks_per_version: self.chunks_per_version,
+            backpressure_timeout: Duration::from_secs_f64(self.backpressure_timeout_s),
+        })
+    }
+
+    /// The collector of actor `actor_id`.
+    pub fn collector(&self, actor_id: u32) -> anyhow::Result<CollectorSettings> {
+        let mut config = SimConfig::from_toml_str(&self.config_toml, "--launch config_toml")?;
+        let distill = if self.teacher.is_empty() {
+            None
+        } else {
+            let teachers = self
+                .teacher
+                .iter()
+                .map(|path| Checkpoint::load(path)?.teacher_policy())
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            config.agents = teachers[actor_id as usize % teachers.len()].agents;
+            Some(DistillSettings {
+                teachers,
+                behaviour: if self.student_drives {
+                    Behaviour::Student
+                } else {
+                    Behaviour::Teacher
+                },
+                temperature: self.teacher_temperature,
+            })
+        };
+        Ok(CollectorSettings {
+            config,
+            envs: self.envs,
+            steps: self.steps,
+            max_episodes: self.max_episodes,
+            seed: actor_seed(self.seed, actor_id),
+            sim_threads: self.sim_threads,
+            per_agent_policies: self.per_agent_policies,
+            distill,
+        })
+    }
+}
+
+/// Episode records a chunk can carry: two per environment (an episode lasts at least a step,
+/// and records beyond this wait for the next chunk, so none is lost).
+pub fn max_episodes(rollout: &RolloutConfig) -> usize {
+    2 * rollout.envs_per_actor
+}
+
+/// The dimensions of every chunk of a run whose actors collect for `net` in `rollout`'s layout
+/// with `slots` agent slots; `flags` as in `shm_schema::rollout_chunk::flags`.
+pub fn chunk_dims(
+    net: &ActorCritic,
+    rollout: &RolloutConfig,
+    slots: usize,
+    flags: u32,
+) -> ChunkDims {
+    let shape = net.shape;
+    ChunkDims {
+        steps: rollout.chunk_steps as u32,
+        envs: rollout.envs_per_actor as u32,
+        slots: slots as u32,
+        obs_width: shape.obs_width as u32,
+        shared_width: shape.shared_width as u32,
+        actions: shape.actions as u32,
+        hidden: HIDDEN as u32,
+        max_episodes: max_episodes(rollout) as u32,
+        flags,
+    }
+}
+
+/// Creates the run's services and spawns `rollout.actors` actors of `launch` (this program's
+/// `relform actor`), which then wait for the first weights; chunks more than `max_policy_lag`
+/// versions old are dropped (counted, logged).
+pub fn start_actors(
+    launch: &ActorLaunch,
+    rollout: &RolloutConfig,
+    dims: ChunkDims,
+    net: &ActorCritic,
+    max_policy_lag: u64,
+) -> anyhow::Result<Transport> {
+    Ok(Transport::start(TransportSettings {
+        run_id: launch.run_id,
+        actors: rollout.actors,
+        dims,
+        params: net.params.len(),
+        normalizer: ValueScale::FLOATS,
+        buffer_per_actor: rollout.chunks_per_actor + 1,
+        max_policy_lag,
+        actor_command: ActorCommand {
+            program: std::env::current_exe()?,
+            args: launch.to_args()?,
+        },
+    })?)
+}
+
+/// Sends `net`'s parameters as policy `version`, with the value normalizer's section.
+pub fn publish_network(
+    transport: &mut Transport,
+    version: u64,
+    net: &ActorCritic,
+    normalizer: &[f32; ValueScale::FLOATS],
+) -> anyhow::Result<()> {
+    let mut params = vec![0.0; net.params.len()];
+    net.params.write_flat(&mut params)?;
+    transport.publish_weights(version, &params, normalizer)?;
+    Ok(())
+}
+
+/// A run id no other run on this machine is using (the transport refuses one in use).
+pub fn run_id() -> u64 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    sim::vec_env::episode_seed(nanos, std::process::id() as usize, 0)
+}
+
+/// The learner's threads: rayon's pool, in which the actor's and the critic's halves of each
+/// minibatch step run side by side (`algo::mappo`). candle's own pools stay at one thread, so
+/// the two halves do not oversubscribe the cores. Both pools read these at first use: set them
+/// before.
+pub fn set_network_threads(threads: usize) {
+    // SAFETY: called before this process starts any thread (loading configurations and
+    // checkpoints starts none).
+    unsafe {
+        std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
