@@ -7,7 +7,8 @@
 //! - [`formation`]: the formation error E(p, q) of eq. 2 and G(q);
 //! - [`lidar`]: ray casts and the obstacle broad phase;
 //! - [`observation`]: the relative observation layout of §II-B;
-//! - [`world`]: one environment and the rewards of eq. 3–5;
+//! - [`reward`]: the rewards of eq. 3–4 and their variants;
+//! - [`world`]: one environment, stepped;
 //! - [`vec_env`]: E environments in parallel, writing into caller-provided buffers;
 //! - [`controller`], [`trace`], [`render`]: driving, recording and drawing episodes.
 
@@ -19,6 +20,7 @@ pub mod kinematics;
 pub mod lidar;
 pub mod observation;
 pub mod render;
+pub mod reward;
 mod stats;
 pub mod trace;
 pub mod vec_env;

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::world::RewardParts;
+use crate::reward::RewardParts;
 
 /// The statistics of one finished episode.
 ///

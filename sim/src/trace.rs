@@ -11,7 +11,8 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
-use crate::world::{RewardParts, World};
+use crate::reward::RewardParts;
+use crate::world::World;
 
 #[derive(Serialize)]
 struct EpisodeLine<'a> {

@@ -2,24 +2,10 @@
 //!
 //! A decision step ([`World::step`]) runs, in order: scheduled and random disconnections,
 //! kinematics of every active vehicle (sub-stepped, see [`crate::kinematics`]), collision
-//! counting with parry2d distance queries, the formation error, the rewards of paper eq. 3–5,
-//! and termination. [`World::observe`] then writes the relative observations (see
-//! [`crate::observation`]). Everything random comes from the episode's own generator, seeded by
-//! [`World::reset`], so an episode is a function of its seed alone.
-//!
-//! Rewards (eq. 3): r_i = r_form + α·r_navi,i + β·r_avoid,i with r_form = −E(p, q)/G(q) shared by
-//! the team (eq. 4), r_navi,i = D_i^{t−1} − D_i^t (eq. 5's navigation term, per agent; or the
-//! team centroid's D^t with `reward.navigation = "centroid"`) and
-//! r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles. With
-//! `reward.cruise_speed` v_c the navigation term pays most at cruise speed: α·p(r_navi,i) with
-//! p(x) = x up to x = v_c·Δt and 2·v_c·Δt − x beyond it. With `reward.formation_penalty =
-//! "root_normalized_error"` the formation term pays −√(E/G) instead of r_form. With
-//! `reward.formation_credit = "own_slot"` agent i's formation term measures n·e_i/G instead of
-//! E/G, e_i = ‖p_i − s_i‖² its squared distance to its slot s_i in eq. 2's best fit, n the active
-//! agents: Σ e_i = E, so the team's mean of n·e_i/G is E/G. With `reward.navigation_credit =
-//! "own_move"` agent i's navigation term measures its own move (c_i^t − c_i^{t−1})·u instead of
-//! r_navi, u the unit vector from the centroid toward the destination as the step starts: the
-//! team's mean is the centroid's move along u.
+//! counting with parry2d distance queries, the formation error, the rewards (see
+//! [`crate::reward`]) and termination. [`World::observe`] then writes the relative
+//! observations (see [`crate::observation`]). Everything random comes from the episode's own
+//! generator, seeded by [`World::reset`], so an episode is a function of its seed alone.
 //!
 //! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
 //! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
@@ -27,9 +13,8 @@
 //! the destination at `scenario.leader_speed` and stopping there. Agent i's target is its fitted
 //! slot carried along by the leader. It observes, in its own frame, the leader in neighbour slot 0
 //! (the other neighbour slots stay empty), its target in the destination block, and its lidar;
-//! it learns from r_i = −‖c_i − target_i‖²/G(q) + α·(d_i^{t−1} − d_i^t) + β·r_avoid,i, with d_i
-//! the distance to its target. E/G and the destination progress r_navi are still what the
-//! statistics report, so both tasks are measured alike.
+//! it is rewarded for tracking its target ([`crate::reward`]). E/G and the destination progress
+//! r_navi are still what the statistics report, so both tasks are measured alike.
 
 use parry2d::math::{Pose, Vector};
 use parry2d::shape::{Ball, Cuboid, Shape};
@@ -40,15 +25,19 @@ use std::f32::consts::PI;
 use std::sync::Arc;
 
 use crate::config::{
-    CollisionResponse, FormationCredit, FormationPenalty, NavigationCredit, NavigationTarget,
-    NeighbourOrder, SimConfig, Task,
+    CollisionResponse, FormationCredit, NavigationCredit, NavigationTarget, NeighbourOrder,
+    SimConfig, Task,
 };
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
 use crate::lidar::{Circle, Lidar, Nearest, NearestReturn, ObstacleGrid, Target};
 use crate::observation::{FeatureLengths, ObsLayout};
+use crate::reward::{self, Reward};
 use crate::stats::{EpisodeAccumulator, EpisodeStats};
+
+/// What [`World::reward`] returns (defined in [`crate::reward`]).
+pub use crate::reward::RewardParts;
 
 /// Everything derived once from a validated configuration and shared by all environments.
 #[derive(Debug)]
@@ -70,6 +59,7 @@ pub struct WorldParams {
     schedule: Vec<(u32, usize)>,
     range_noise: Option<Normal<f32>>,
     bearing_noise: Option<Normal<f32>>,
+    reward: Reward,
 }
 
 impl WorldParams {
@@ -116,6 +106,7 @@ impl WorldParams {
             schedule,
             range_noise: noise(config.sensing.range_noise_std),
             bearing_noise: noise(config.sensing.bearing_noise_std),
+            reward: Reward::new(&config.reward, config.vehicle.dt),
             config,
         })
     }
@@ -154,42 +145,6 @@ impl WorldParams {
             },
             lidar: c.lidar.range,
         }
-    }
-}
-
-/// The reward of one agent in one step, by component (paper eq. 3).
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
-pub struct RewardParts {
-    /// r_form = −E/G.
-    pub form: f32,
-    /// r_navi = D^{t−1} − D^t, m.
-    pub navi: f32,
-    /// r_avoid = −(collisions this step).
-    pub avoid: f32,
-    /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
-    /// paid most at `reward.cruise_speed` and credited as `reward.navigation_credit` says, r_form
-    /// as `reward.formation_penalty` and `reward.formation_credit` shape it),
-    /// the tracking reward in the leader-follower task
-    /// (module docs).
-    pub total: f32,
-}
-
-/// The progress the navigation term pays for (`reward.cruise_speed`): r_navi up to one step at
-/// cruise speed, then as much less as it exceeds it, so the pay peaks at cruise speed.
-fn paid_progress(navi: f32, cruise_step: f32) -> f32 {
-    if navi <= cruise_step {
-        navi
-    } else {
-        2.0 * cruise_step - navi
-    }
-}
-
-/// What the formation term pays for a normalized error x (`reward.formation_penalty`): −x or
-/// −√x.
-fn paid_formation(penalty: FormationPenalty, x: f64) -> f32 {
-    match penalty {
-        FormationPenalty::NormalizedError => -x as f32,
-        FormationPenalty::RootNormalizedError => -x.sqrt() as f32,
     }
 }
 
@@ -569,17 +524,13 @@ impl World {
         }
 
         self.update_formation_error();
-        let normalized_error = self.formation_error / self.formation_scale;
-        let r_form = -normalized_error as f32;
-        let penalty = cfg.reward.formation_penalty;
-        let team_form = paid_formation(penalty, normalized_error);
-        let active_agents = self.positions_scratch.len() as f64;
+        let team_formation = p.reward.team_formation(
+            self.formation_error,
+            self.formation_scale,
+            &self.formation_shares,
+            self.positions_scratch.len(),
+        );
         let mut active_index = 0;
-        let (alpha, beta) = (cfg.reward.alpha, cfg.reward.beta);
-        let cruise_step = cfg
-            .reward
-            .cruise_speed
-            .map_or(f32::INFINITY, |v| v * cfg.vehicle.dt);
         let shared_navigation = self.shared_navigation_distance();
         // Leader-follower: where the leader will be, and G(q) of the whole team.
         let follow = self.leader.as_ref().map(|l| {
@@ -591,37 +542,31 @@ impl World {
                 self.rewards[i] = RewardParts::default();
                 continue;
             }
-            let paid_form = match cfg.reward.formation_credit {
-                FormationCredit::Team => team_form,
-                FormationCredit::OwnSlot => paid_formation(
-                    penalty,
-                    active_agents * self.formation_shares[active_index] / self.formation_scale,
-                ),
-            };
+            let formation_pay = team_formation.pay(active_index);
             active_index += 1;
             let d = self.navigation_distance(i, shared_navigation);
-            let navi = self.navigation_distance_before[i] - d;
+            let navi = reward::progress(self.navigation_distance_before[i], d);
             self.navigation_distance_before[i] = d;
-            let avoid = -(self.collisions[i] as f32);
+            let avoid = reward::avoidance(self.collisions[i]);
             let total = match (self.leader.as_mut(), follow) {
                 (Some(leader), Some((at, team_scale))) => {
                     let target = leader.target(i, at);
                     let c = self.centres[i];
                     let d_target = length(target[0] - c[0], target[1] - c[1]);
-                    let follow = leader.distance_to_target[i] - d_target;
+                    let closed = reward::progress(leader.distance_to_target[i], d_target);
                     leader.distance_to_target[i] = d_target;
-                    -d_target * d_target / team_scale + alpha * follow + beta * avoid
+                    p.reward
+                        .leader_follower_total(d_target, closed, team_scale, avoid)
                 }
                 _ => {
-                    let credited = team_way.map_or(navi, |u| {
-                        let (c, b) = (self.centres[i], self.centres_before[i]);
-                        (c[0] - b[0]) * u[0] + (c[1] - b[1]) * u[1]
-                    });
-                    paid_form + alpha * paid_progress(credited, cruise_step) + beta * avoid
+                    let own_move = team_way
+                        .map(|u| reward::own_move(self.centres[i], self.centres_before[i], u));
+                    p.reward
+                        .formation_task_total(formation_pay, navi, own_move, avoid)
                 }
             };
             self.rewards[i] = RewardParts {
-                form: r_form,
+                form: team_formation.r_form,
                 navi,
                 avoid,
                 total,
