@@ -315,7 +315,7 @@ pub enum Task {
     /// leader moves from the team's spawn centroid straight to the destination at
     /// `leader_speed`; each agent tracks its own point of the ideal formation fitted onto the
     /// spawn positions and carried along by the leader, and observes only that point, the
-    /// leader and its lidar ([`crate::world`] says how).
+    /// leader and its lidar ([`crate::observation`] and [`crate::reward`] say how).
     LeaderFollower,
 }
 

@@ -6,7 +6,7 @@
 //! - [`kinematics`]: one vehicle model, Ackermann (L > 0) or unicycle (L = 0);
 //! - [`formation`]: the formation error E(p, q) of eq. 2 and G(q);
 //! - [`lidar`]: ray casts and the obstacle broad phase;
-//! - [`observation`]: the relative observation layout of §II-B;
+//! - [`observation`]: the relative observation layout of §II-B and its writer;
 //! - [`reward`]: the rewards of eq. 3–4 and their variants;
 //! - [`world`]: one environment, stepped;
 //! - [`vec_env`]: E environments in parallel, writing into caller-provided buffers;
@@ -17,6 +17,7 @@ pub mod controller;
 mod error;
 pub mod formation;
 pub mod kinematics;
+mod leader;
 pub mod lidar;
 pub mod observation;
 pub mod render;

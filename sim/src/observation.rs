@@ -20,8 +20,24 @@
 //! The centralized critic's shared observation of agent i is `shared_width() = N_max · width()`:
 //! agent i's own observation first, then those of the other slots in index order (agent-specific
 //! global state, as the MAPPO reference recommends), zeros for absent agents.
+//!
+//! In the leader-follower task (`scenario.task = "leader_follower"`) a follower sees the virtual
+//! leader in neighbour slot 0 (the other neighbour slots stay empty), its target in the
+//! destination block, and its lidar.
+//!
+//! [`World::observe`](crate::World::observe) fills the rows of one environment with the writer
+//! beside this layout, drawing the optional sensing noise and link dropout (`sensing.*`) from
+//! the episode's generator.
 
+use rand::RngExt;
+use rand_distr::{Distribution, Normal};
+use rand_pcg::Pcg64Mcg;
 use std::ops::Range;
+
+use crate::config::{NeighbourOrder, SensingConfig};
+use crate::kinematics::{VehicleState, length};
+use crate::leader::VirtualLeader;
+use crate::lidar::NearestReturn;
 
 /// Floats per neighbour slot: range, cos, sin, present.
 pub const NEIGHBOUR_WIDTH: usize = 4;
@@ -110,4 +126,159 @@ pub struct FeatureLengths {
     pub destination: f32,
     /// Of the lidar return: the lidar's range.
     pub lidar: f32,
+}
+
+/// One environment as its agents sense it, read by [`ObservationWriter::write`].
+pub(crate) struct Scene<'a> {
+    /// Every agent's rear-axle state (for its heading), N of them.
+    pub vehicles: &'a [VehicleState],
+    /// Every agent's body centre.
+    pub centres: &'a [[f32; 2]],
+    pub active: &'a [bool],
+    pub destination: [f32; 2],
+    /// The leader-follower task's leader and where it is now; `None` in the formation task.
+    pub leader: Option<(&'a VirtualLeader, [f32; 2])>,
+    /// Every agent's shortest lidar return (read for the active agents).
+    pub lidar_nearest: &'a [Option<NearestReturn>],
+}
+
+/// Writes the observations of the layout above, with the scenario's sensing, resolved once.
+#[derive(Debug)]
+pub(crate) struct ObservationWriter {
+    layout: ObsLayout,
+    range_noise: Option<Normal<f32>>,
+    bearing_noise: Option<Normal<f32>>,
+    /// Probability that an agent does not hear a given neighbour in a step.
+    link_dropout: f32,
+    packed: bool,
+    /// What a scan with no return reads, m.
+    lidar_range: f32,
+}
+
+impl ObservationWriter {
+    pub(crate) fn new(
+        layout: ObsLayout,
+        sensing: &SensingConfig,
+        neighbour_order: NeighbourOrder,
+        lidar_range: f32,
+    ) -> Self {
+        let noise = |std: f32| {
+            (std > 0.0).then(|| Normal::new(0.0, std).expect("std validated finite and > 0"))
+        };
+        ObservationWriter {
+            layout,
+            range_noise: noise(sensing.range_noise_std),
+            bearing_noise: noise(sensing.bearing_noise_std),
+            link_dropout: sensing.link_dropout,
+            packed: neighbour_order == NeighbourOrder::Packed,
+            lidar_range,
+        }
+    }
+
+    /// Writes every slot's observation (N_max rows of `width()`), shared observation (N_max rows
+    /// of `shared_width()`) and active mask (N_max entries) of `scene`; noise and dropout come
+    /// from `rng`.
+    pub(crate) fn write(
+        &self,
+        scene: &Scene<'_>,
+        rng: &mut Pcg64Mcg,
+        obs: &mut [f32],
+        shared: &mut [f32],
+        active: &mut [u8],
+    ) {
+        let layout = self.layout;
+        let (w, slots, n) = (layout.width(), layout.slots(), scene.centres.len());
+        debug_assert_eq!(obs.len(), slots * w);
+        debug_assert_eq!(shared.len(), slots * layout.shared_width());
+        debug_assert_eq!(active.len(), slots);
+        let packed = self.packed;
+        for i in 0..slots {
+            let row = &mut obs[i * w..(i + 1) * w];
+            if i >= n || !scene.active[i] {
+                row.fill(0.0);
+                active[i] = 0;
+                continue;
+            }
+            active[i] = 1;
+            let me = scene.centres[i];
+            let (sin_t, cos_t) = scene.vehicles[i].theta.sin_cos();
+            // (range, cos, sin) of a point in agent i's frame, with the configured sensing noise.
+            let relative = |target: [f32; 2], rng: &mut Pcg64Mcg| -> [f32; 3] {
+                let (dx, dy) = (target[0] - me[0], target[1] - me[1]);
+                let d = length(dx, dy);
+                let (mut c, mut s) = if d > 0.0 {
+                    ((dx * cos_t + dy * sin_t) / d, (dy * cos_t - dx * sin_t) / d)
+                } else {
+                    (1.0, 0.0)
+                };
+                let mut range = d;
+                if let Some(noise) = &self.range_noise {
+                    // A measured range is never negative.
+                    range = (range + noise.sample(rng)).max(0.0);
+                }
+                if let Some(noise) = &self.bearing_noise {
+                    let (se, ce) = noise.sample(rng).sin_cos();
+                    (c, s) = (c * ce - s * se, s * ce + c * se);
+                }
+                [range, c, s]
+            };
+            if let Some((leader, at)) = scene.leader {
+                // Leader-follower: the leader in slot 0, the agent's target as its destination.
+                row.fill(0.0);
+                let [range, c, s] = relative(at, rng);
+                row[layout.neighbour(0)].copy_from_slice(&[range, c, s, 1.0]);
+                let target = relative(leader.target(i, at), rng);
+                row[layout.destination()].copy_from_slice(&target);
+            } else {
+                let mut filled = 0;
+                for j in (0..slots).filter(|&j| j != i) {
+                    let slot = if packed {
+                        filled
+                    } else {
+                        ObsLayout::slot_of(i, j)
+                    };
+                    let block = &mut row[layout.neighbour(slot)];
+                    let heard = j < n
+                        && scene.active[j]
+                        && !(self.link_dropout > 0.0 && rng.random::<f32>() < self.link_dropout);
+                    if heard {
+                        let [range, c, s] = relative(scene.centres[j], rng);
+                        block.copy_from_slice(&[range, c, s, 1.0]);
+                        filled += 1;
+                    } else if !packed {
+                        block.fill(0.0);
+                    }
+                }
+                if packed {
+                    for slot in filled..slots - 1 {
+                        row[layout.neighbour(slot)].fill(0.0);
+                    }
+                }
+                let dest = relative(scene.destination, rng);
+                row[layout.destination()].copy_from_slice(&dest);
+            }
+
+            let lidar_block = match scene.lidar_nearest[i] {
+                Some(hit) => {
+                    let (s, c) = hit.bearing.sin_cos();
+                    [hit.distance, c, s]
+                }
+                None => [self.lidar_range, 0.0, 0.0],
+            };
+            row[layout.lidar()].copy_from_slice(&lidar_block);
+        }
+        let sw = layout.shared_width();
+        for i in 0..slots {
+            let out = &mut shared[i * sw..(i + 1) * sw];
+            if active[i] == 0 {
+                out.fill(0.0);
+                continue;
+            }
+            out[..w].copy_from_slice(&obs[i * w..(i + 1) * w]);
+            let others = (0..slots).filter(|&j| j != i);
+            for (block, j) in out[w..].chunks_exact_mut(w).zip(others) {
+                block.copy_from_slice(&obs[j * w..(j + 1) * w]);
+            }
+        }
+    }
 }

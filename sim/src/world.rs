@@ -7,32 +7,28 @@
 //! observations (see [`crate::observation`]). Everything random comes from the episode's own
 //! generator, seeded by [`World::reset`], so an episode is a function of its seed alone.
 //!
-//! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): at the
-//! episode start the ideal formation is fitted onto the spawn positions (eq. 2's best rotation,
-//! translation and assignment) and a virtual leader starts at their centroid, moving straight to
-//! the destination at `scenario.leader_speed` and stopping there. Agent i's target is its fitted
-//! slot carried along by the leader. It observes, in its own frame, the leader in neighbour slot 0
-//! (the other neighbour slots stay empty), its target in the destination block, and its lidar;
-//! it is rewarded for tracking its target ([`crate::reward`]). E/G and the destination progress
-//! r_navi are still what the statistics report, so both tasks are measured alike.
+//! The leader-follower task (`scenario.task`, the paper's RL baseline of §IV-C.2): a virtual
+//! leader carries each agent's slot of the ideal formation, fitted onto the spawn positions,
+//! from their centroid to the destination; each agent observes the leader and its target and
+//! is rewarded for tracking it. E/G and the destination progress r_navi are still what the
+//! statistics report, so both tasks are measured alike.
 
 use parry2d::math::{Pose, Vector};
 use parry2d::shape::{Ball, Cuboid, Shape};
 use rand::{RngExt, SeedableRng};
-use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64Mcg;
 use std::f32::consts::PI;
 use std::sync::Arc;
 
 use crate::config::{
-    CollisionResponse, FormationCredit, NavigationCredit, NavigationTarget, NeighbourOrder,
-    SimConfig, Task,
+    CollisionResponse, FormationCredit, NavigationCredit, NavigationTarget, SimConfig, Task,
 };
 use crate::error::{Error, Result};
 use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
+use crate::leader::VirtualLeader;
 use crate::lidar::{Circle, Lidar, Nearest, NearestReturn, ObstacleGrid, Target};
-use crate::observation::{FeatureLengths, ObsLayout};
+use crate::observation::{FeatureLengths, ObsLayout, ObservationWriter, Scene};
 use crate::reward::{self, Reward};
 use crate::stats::{EpisodeAccumulator, EpisodeStats};
 
@@ -57,8 +53,7 @@ pub struct WorldParams {
     body: Cuboid,
     /// The schedule of disconnections, sorted by step.
     schedule: Vec<(u32, usize)>,
-    range_noise: Option<Normal<f32>>,
-    bearing_noise: Option<Normal<f32>>,
+    observations: ObservationWriter,
     reward: Reward,
 }
 
@@ -87,14 +82,20 @@ impl WorldParams {
             .map(|e| (e.step, e.agent))
             .collect();
         schedule.sort_unstable();
-        let noise = |std: f32| {
-            (std > 0.0).then(|| Normal::new(0.0, std).expect("std validated finite and > 0"))
-        };
+        let lidar = Lidar::new(config.lidar.rays, config.lidar.range);
+        let layout = ObsLayout::new(config.slots());
         Ok(WorldParams {
             kinematics: Kinematics::new(&config.vehicle),
             actions: ActionTable::new(&config.vehicle),
-            lidar: Lidar::new(config.lidar.rays, config.lidar.range),
-            layout: ObsLayout::new(config.slots()),
+            observations: ObservationWriter::new(
+                layout,
+                &config.sensing,
+                config.observation.neighbour_order,
+                lidar.range(),
+            ),
+            reward: Reward::new(&config.reward, config.vehicle.dt),
+            lidar,
+            layout,
             ideals,
             error_options: ErrorOptions {
                 allow_reflection: f.allow_reflection,
@@ -104,9 +105,6 @@ impl WorldParams {
             bounding_radius: half_extents[0].hypot(half_extents[1]),
             body: Cuboid::new(Vector::new(half_extents[0], half_extents[1])),
             schedule,
-            range_noise: noise(config.sensing.range_noise_std),
-            bearing_noise: noise(config.sensing.bearing_noise_std),
-            reward: Reward::new(&config.reward, config.vehicle.dt),
             config,
         })
     }
@@ -192,40 +190,6 @@ pub struct World {
     episode: EpisodeAccumulator,
     /// The leader-follower task's state, `None` in the formation task.
     leader: Option<VirtualLeader>,
-}
-
-/// The virtual leader of the leader-follower task and the slots it carries.
-#[derive(Debug, Clone, Default)]
-struct VirtualLeader {
-    start: [f32; 2],
-    /// Unit vector from `start` toward the destination.
-    direction: [f32; 2],
-    /// Distance from `start` to the destination, where the leader stops.
-    travel: f32,
-    /// Each agent's fitted slot at the episode start.
-    slots: Vec<[f32; 2]>,
-    /// Each agent's distance to its target after the last step.
-    distance_to_target: Vec<f32>,
-}
-
-impl VirtualLeader {
-    /// The leader's position after `t` decision steps of `dt`.
-    fn at(&self, t: u32, dt: f32, speed: f32) -> [f32; 2] {
-        let s = (t as f32 * dt * speed).min(self.travel);
-        [
-            self.start[0] + s * self.direction[0],
-            self.start[1] + s * self.direction[1],
-        ]
-    }
-
-    /// Agent i's target when the leader is at `leader`.
-    fn target(&self, i: usize, leader: [f32; 2]) -> [f32; 2] {
-        let q = self.slots[i];
-        [
-            q[0] + leader[0] - self.start[0],
-            q[1] + leader[1] - self.start[1],
-        ]
-    }
 }
 
 impl World {
@@ -398,36 +362,28 @@ impl World {
     /// The leader-follower task: fits the ideal formation onto the spawn positions and puts the
     /// leader at their centroid, heading for the destination.
     fn place_leader(&mut self) {
-        let Some(mut leader) = self.leader.take() else {
+        if self.leader.is_none() {
             return;
-        };
+        }
         let p = Arc::clone(&self.params);
         let positions = self.active_positions();
         let ideal = p
             .ideal(positions.len())
             .expect("a validated team has ≥ 2 agents");
         let fit = ideal.fit(&positions, p.error_options);
-        leader.slots = fit
+        let slots = fit
             .slots
             .iter()
             .map(|s| [s[0] as f32, s[1] as f32])
             .collect();
         let c = crate::formation::centroid(&positions);
-        leader.start = [c[0] as f32, c[1] as f32];
-        let (dx, dy) = (
-            self.destination[0] - leader.start[0],
-            self.destination[1] - leader.start[1],
-        );
-        leader.travel = length(dx, dy);
-        leader.direction = if leader.travel > 0.0 {
-            [dx / leader.travel, dy / leader.travel]
-        } else {
-            [1.0, 0.0]
-        };
-        leader.distance_to_target = (0..self.vehicles.len())
-            .map(|i| self.distance_to(i, leader.slots[i]))
-            .collect();
-        self.leader = Some(leader);
+        let start = [c[0] as f32, c[1] as f32];
+        self.leader = Some(VirtualLeader::new(
+            start,
+            self.destination,
+            slots,
+            &self.centres,
+        ));
     }
 
     /// The virtual leader's position now, in the leader-follower task.
@@ -750,106 +706,26 @@ impl World {
     /// Writes every slot's observation (N_max rows of `layout.width()`), shared observation
     /// (N_max rows of `layout.shared_width()`) and active mask (N_max entries).
     pub fn observe(&mut self, obs: &mut [f32], shared: &mut [f32], active: &mut [u8]) {
-        let p = Arc::clone(&self.params);
-        let layout = p.layout;
-        let (w, slots, n) = (layout.width(), layout.slots(), self.vehicles.len());
-        debug_assert_eq!(obs.len(), slots * w);
-        debug_assert_eq!(shared.len(), slots * layout.shared_width());
-        debug_assert_eq!(active.len(), slots);
-        let sensing = &p.config.sensing;
-        let packed = p.config.observation.neighbour_order == NeighbourOrder::Packed;
-        for i in 0..slots {
-            let row = &mut obs[i * w..(i + 1) * w];
-            if i >= n || !self.active[i] {
-                row.fill(0.0);
-                active[i] = 0;
-                continue;
-            }
-            active[i] = 1;
-            let me = self.centres[i];
-            let (sin_t, cos_t) = self.vehicles[i].theta.sin_cos();
-            // (range, cos, sin) of a point in agent i's frame, with the configured sensing noise.
-            let relative = |target: [f32; 2], rng: &mut Pcg64Mcg| -> [f32; 3] {
-                let (dx, dy) = (target[0] - me[0], target[1] - me[1]);
-                let d = length(dx, dy);
-                let (mut c, mut s) = if d > 0.0 {
-                    ((dx * cos_t + dy * sin_t) / d, (dy * cos_t - dx * sin_t) / d)
-                } else {
-                    (1.0, 0.0)
-                };
-                let mut range = d;
-                if let Some(noise) = &p.range_noise {
-                    // A measured range is never negative.
-                    range = (range + noise.sample(rng)).max(0.0);
-                }
-                if let Some(noise) = &p.bearing_noise {
-                    let (se, ce) = noise.sample(rng).sin_cos();
-                    (c, s) = (c * ce - s * se, s * ce + c * se);
-                }
-                [range, c, s]
-            };
-            if let Some(leader) = &self.leader {
-                // Leader-follower: the leader in slot 0, the agent's target as its destination.
-                let at = leader.at(self.t, p.kinematics.dt, p.config.scenario.leader_speed);
-                row.fill(0.0);
-                let [range, c, s] = relative(at, &mut self.rng);
-                row[layout.neighbour(0)].copy_from_slice(&[range, c, s, 1.0]);
-                let target = relative(leader.target(i, at), &mut self.rng);
-                row[layout.destination()].copy_from_slice(&target);
-            } else {
-                let mut filled = 0;
-                for j in (0..slots).filter(|&j| j != i) {
-                    let slot = if packed {
-                        filled
-                    } else {
-                        ObsLayout::slot_of(i, j)
-                    };
-                    let block = &mut row[layout.neighbour(slot)];
-                    let heard = j < n
-                        && self.active[j]
-                        && !(sensing.link_dropout > 0.0
-                            && self.rng.random::<f32>() < sensing.link_dropout);
-                    if heard {
-                        let [range, c, s] = relative(self.centres[j], &mut self.rng);
-                        block.copy_from_slice(&[range, c, s, 1.0]);
-                        filled += 1;
-                    } else if !packed {
-                        block.fill(0.0);
-                    }
-                }
-                if packed {
-                    for slot in filled..slots - 1 {
-                        row[layout.neighbour(slot)].fill(0.0);
-                    }
-                }
-                let dest = relative(self.destination, &mut self.rng);
-                row[layout.destination()].copy_from_slice(&dest);
-            }
-
-            let nearest = self.scan_nearest(i);
-            self.lidar_nearest[i] = nearest;
-            let lidar_block = match nearest {
-                Some(hit) => {
-                    let (s, c) = hit.bearing.sin_cos();
-                    [hit.distance, c, s]
-                }
-                None => [p.lidar.range(), 0.0, 0.0],
-            };
-            row[layout.lidar()].copy_from_slice(&lidar_block);
-        }
-        let sw = layout.shared_width();
-        for i in 0..slots {
-            let out = &mut shared[i * sw..(i + 1) * sw];
-            if active[i] == 0 {
-                out.fill(0.0);
-                continue;
-            }
-            out[..w].copy_from_slice(&obs[i * w..(i + 1) * w]);
-            let others = (0..slots).filter(|&j| j != i);
-            for (block, j) in out[w..].chunks_exact_mut(w).zip(others) {
-                block.copy_from_slice(&obs[j * w..(j + 1) * w]);
+        for i in 0..self.vehicles.len() {
+            if self.active[i] {
+                self.lidar_nearest[i] = self.scan_nearest(i);
             }
         }
+        let p = &*self.params;
+        let leader = self.leader.as_ref().map(|l| {
+            let at = l.at(self.t, p.kinematics.dt, p.config.scenario.leader_speed);
+            (l, at)
+        });
+        let scene = Scene {
+            vehicles: &self.vehicles,
+            centres: &self.centres,
+            active: &self.active,
+            destination: self.destination,
+            leader,
+            lidar_nearest: &self.lidar_nearest,
+        };
+        p.observations
+            .write(&scene, &mut self.rng, obs, shared, active);
     }
 
     /// The targets agent i's lidar can see: obstacles within reach and the other active agents.
