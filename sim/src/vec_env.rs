@@ -177,53 +177,18 @@ impl VecEnv {
     /// Steps every env with `actions` (one per env and slot) and writes the results into `out`.
     pub fn step(&mut self, actions: &[u32], out: StepBuffers<'_>) -> Result<()> {
         self.check(Some(actions), &out)?;
-        let l = self.layout();
-        let (w, sw, slots) = (l.width(), l.shared_width(), l.slots());
         let seed = self.seed;
-        let work = self
-            .worlds
-            .par_iter_mut()
-            .zip(self.episodes_started.par_iter_mut())
-            .zip(self.finished.par_iter_mut())
-            .zip(actions.par_chunks(slots))
-            .zip(out.obs.par_chunks_mut(slots * w))
-            .zip(out.shared_obs.par_chunks_mut(slots * sw))
-            .zip(out.rewards.par_chunks_mut(slots))
-            .zip(out.active.par_chunks_mut(slots))
-            .zip(out.dones.par_iter_mut())
-            .enumerate()
-            // An env step is a microsecond: hand threads batches, not single envs.
-            .with_min_len(MIN_ENVS_PER_TASK);
-        let run = move || {
-            work.try_for_each(
-                |(
-                    e,
-                    (
-                        (
-                            ((((((world, started), finished), actions), obs), shared), rewards),
-                            active,
-                        ),
-                        done,
-                    ),
-                )| {
-                    let n = world.agents();
-                    let outcome = world.step(&actions[..n], e)?;
-                    world.learning_rewards(rewards);
-                    *done = match outcome {
-                        StepOutcome::Running => Done::Running,
-                        StepOutcome::Terminated => Done::Terminated,
-                        StepOutcome::Truncated => Done::Truncated,
-                    } as u8;
-                    if outcome != StepOutcome::Running {
-                        finished.push(world.episode_stats());
-                        world.reset(episode_seed(seed, e, *started));
-                        *started += 1;
-                    }
-                    world.observe(obs, shared, active);
-                    Ok::<(), Error>(())
-                },
-            )
-        };
+        let work = env_steps(
+            self.params.layout,
+            &mut self.worlds,
+            &mut self.episodes_started,
+            &mut self.finished,
+            actions,
+            out,
+        )
+        // An env step is a microsecond: hand threads batches, not single envs.
+        .with_min_len(MIN_ENVS_PER_TASK);
+        let run = move || work.try_for_each(|env| env.step(seed));
         match &self.pool {
             Some(pool) => pool.install(run),
             None => run(),
@@ -263,4 +228,95 @@ impl VecEnv {
         }
         Ok(())
     }
+}
+
+/// One env's part of a step: its world and episode bookkeeping, its actions, and its rows of the
+/// caller's buffers.
+struct EnvStep<'a> {
+    env: usize,
+    world: &'a mut World,
+    episodes_started: &'a mut u64,
+    finished: &'a mut Vec<EpisodeStats>,
+    actions: &'a [u32],
+    obs: &'a mut [f32],
+    shared_obs: &'a mut [f32],
+    rewards: &'a mut [f32],
+    active: &'a mut [u8],
+    done: &'a mut u8,
+}
+
+impl EnvStep<'_> {
+    /// Steps the env and writes its rows; an episode that ended is recorded, and the env's next
+    /// episode of the run seeded `seed` begins.
+    fn step(self, seed: u64) -> Result<()> {
+        let world = self.world;
+        let n = world.agents();
+        let outcome = world.step(&self.actions[..n], self.env)?;
+        world.learning_rewards(self.rewards);
+        *self.done = match outcome {
+            StepOutcome::Running => Done::Running,
+            StepOutcome::Terminated => Done::Terminated,
+            StepOutcome::Truncated => Done::Truncated,
+        } as u8;
+        if outcome != StepOutcome::Running {
+            self.finished.push(world.episode_stats());
+            world.reset(episode_seed(seed, self.env, *self.episodes_started));
+            *self.episodes_started += 1;
+        }
+        world.observe(self.obs, self.shared_obs, self.active);
+        Ok(())
+    }
+}
+
+/// Splits the envs' state, `actions` and the buffers of `out` (of the lengths
+/// [`VecEnv::buffer_lengths`] gives for `layout`) into one [`EnvStep`] per env, in env order.
+fn env_steps<'a>(
+    layout: ObsLayout,
+    worlds: &'a mut [World],
+    episodes_started: &'a mut [u64],
+    finished: &'a mut [Vec<EpisodeStats>],
+    actions: &'a [u32],
+    out: StepBuffers<'a>,
+) -> impl IndexedParallelIterator<Item = EnvStep<'a>> {
+    let (w, sw, slots) = (layout.width(), layout.shared_width(), layout.slots());
+    (
+        worlds.par_iter_mut(),
+        episodes_started.par_iter_mut(),
+        finished.par_iter_mut(),
+        actions.par_chunks(slots),
+        out.obs.par_chunks_mut(slots * w),
+        out.shared_obs.par_chunks_mut(slots * sw),
+        out.rewards.par_chunks_mut(slots),
+        out.active.par_chunks_mut(slots),
+        out.dones.par_iter_mut(),
+    )
+        .into_par_iter()
+        .enumerate()
+        .map(
+            |(
+                env,
+                (
+                    world,
+                    episodes_started,
+                    finished,
+                    actions,
+                    obs,
+                    shared_obs,
+                    rewards,
+                    active,
+                    done,
+                ),
+            )| EnvStep {
+                env,
+                world,
+                episodes_started,
+                finished,
+                actions,
+                obs,
+                shared_obs,
+                rewards,
+                active,
+                done,
+            },
+        )
 }
