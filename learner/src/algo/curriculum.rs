@@ -3,11 +3,16 @@
 //! policy has mastered the current one.
 //!
 //! Two plans:
-//! - **Adaptive** (the paper's): after every iteration, the mean return of the episodes that ran
-//!   at the current level is recorded. The level is raised when (a) at least `min_steps_per_level`
-//!   env steps were spent at it, (b) `2·window` iterations with episodes were recorded there, and
-//!   (c) the moving average has converged: with M₁ the mean of the last `window` iterations'
-//!   returns and M₀ the mean of the `window` before them, (M₁ − M₀) / max(|M₀|, 1) < `epsilon`.
+//! - **Adaptive** (the paper's rule, with a performance gate): after every iteration, the
+//!   figures of the episodes that ran at the current level are recorded ([`LevelFigures`]). The
+//!   level is raised when (a) at least `min_steps_per_level` env steps were spent at it, (b)
+//!   `2·window` iterations with episodes were recorded there, (c) the return has converged: with
+//!   M₁ the mean of the last `window` iterations' returns and M₀ the mean of the `window` before
+//!   them, |M₁ − M₀| / max(|M₀|, 1) < `epsilon` — a return still rising *or falling* has not —
+//!   and (d) the policy performs at this level: over the last `window` iterations the mean
+//!   collision-free rate is at least `min_collision_free_rate` and the mean second-half E/G at
+//!   most `max_formation_error`. Without (d) a flat return counts as mastery even when the team
+//!   collides or never forms, and the levels rise at about the minimum steps per level.
 //! - **Fixed**: a schedule `level:steps,...`, for scripted sweeps; the last level stays.
 
 use serde::{Deserialize, Serialize};
@@ -31,6 +36,13 @@ pub struct EscalationRule {
     pub min_steps_per_level: u64,
     /// The level training stops escalating at. (default 4.)
     pub max_level: usize,
+    /// Mean collision-free rate over the last window's episodes at a level before it may be
+    /// left. (default 0.9: the project's level-3 bar.)
+    pub min_collision_free_rate: f64,
+    /// Mean second-half E/G over the last window's episodes at a level before it may be left.
+    /// (default 0.05: the project's level-3 bar, and the E/G under which a formation counts as
+    /// converged in evaluation.)
+    pub max_formation_error: f64,
 }
 
 impl Default for EscalationRule {
@@ -40,6 +52,8 @@ impl Default for EscalationRule {
             window: 10,
             min_steps_per_level: 200_000,
             max_level: MAX_LEVEL,
+            min_collision_free_rate: 0.9,
+            max_formation_error: 0.05,
         }
     }
 }
@@ -111,6 +125,20 @@ impl CurriculumPlan {
                         "must be finite",
                     ));
                 }
+                if !(0.0..=1.0).contains(&r.min_collision_free_rate) {
+                    return Err(ConfigError::out_of_range(
+                        "curriculum.adaptive.min_collision_free_rate",
+                        r.min_collision_free_rate,
+                        "must be in [0, 1]",
+                    ));
+                }
+                if !(r.max_formation_error >= 0.0) {
+                    return Err(ConfigError::out_of_range(
+                        "curriculum.adaptive.max_formation_error",
+                        r.max_formation_error,
+                        "must be ≥ 0 (inf: no bound)",
+                    ));
+                }
                 if r.window == 0 {
                     return Err(ConfigError::out_of_range(
                         "curriculum.adaptive.window",
@@ -148,6 +176,15 @@ pub fn parse_steps(text: &str) -> Result<u64, ConfigError> {
     Ok((value * factor).round() as u64)
 }
 
+/// What the episodes that finished in one iteration at the current level did (means over them).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LevelFigures {
+    pub episode_return: f64,
+    pub collision_free_rate: f64,
+    /// Second-half E/G.
+    pub formation_error: f64,
+}
+
 /// A level change, for the log and the metrics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Transition {
@@ -166,8 +203,9 @@ pub struct Curriculum {
     pub steps_at_level: u64,
     /// Env steps at each level so far (index = level).
     pub steps_per_level: Vec<u64>,
-    /// Mean returns of the last 2·window iterations at this level (adaptive plan).
-    returns: VecDeque<f64>,
+    /// The figures of the last 2·window iterations at this level (adaptive plan).
+    #[serde(default)]
+    recent: VecDeque<LevelFigures>,
     pub transitions: Vec<Transition>,
     /// Position in a fixed schedule.
     stage: usize,
@@ -185,19 +223,19 @@ impl Curriculum {
             level,
             steps_at_level: 0,
             steps_per_level: vec![0; MAX_LEVEL + 1],
-            returns: VecDeque::new(),
+            recent: VecDeque::new(),
             transitions: Vec::new(),
             stage: 0,
         }
     }
 
     /// Records an iteration of `env_steps` steps whose finished episodes at the current level
-    /// had mean return `mean_return` (None: none finished), and returns the transition if the
-    /// level changes. `total_steps` and `iteration` are the counters after it.
+    /// did `figures` (None: none finished), and returns the transition if the level changes.
+    /// `total_steps` and `iteration` are the counters after it.
     pub fn observe(
         &mut self,
         env_steps: u64,
-        mean_return: Option<f64>,
+        figures: Option<LevelFigures>,
         total_steps: u64,
         iteration: u64,
     ) -> Option<Transition> {
@@ -216,20 +254,33 @@ impl Curriculum {
                 }
             }
             CurriculumPlan::Adaptive(rule) => {
-                if let Some(r) = mean_return {
-                    self.returns.push_back(r);
-                    while self.returns.len() > 2 * rule.window {
-                        self.returns.pop_front();
+                if let Some(f) = figures {
+                    self.recent.push_back(f);
+                    while self.recent.len() > 2 * rule.window {
+                        self.recent.pop_front();
                     }
                 }
                 (self.level < rule.max_level
                     && self.steps_at_level >= rule.min_steps_per_level
-                    && self.returns.len() == 2 * rule.window
+                    && self.recent.len() == 2 * rule.window
                     && {
                         let w = rule.window as f64;
-                        let older: f64 = self.returns.iter().take(rule.window).sum::<f64>() / w;
-                        let newer: f64 = self.returns.iter().skip(rule.window).sum::<f64>() / w;
-                        (newer - older) / older.abs().max(1.0) < rule.epsilon
+                        let mean = |skip: usize, f: fn(&LevelFigures) -> f64| {
+                            self.recent
+                                .iter()
+                                .skip(skip)
+                                .take(rule.window)
+                                .map(f)
+                                .sum::<f64>()
+                                / w
+                        };
+                        let older = mean(0, |f| f.episode_return);
+                        let newer = mean(rule.window, |f| f.episode_return);
+                        let converged = (newer - older).abs() / older.abs().max(1.0) < rule.epsilon;
+                        let performs = mean(rule.window, |f| f.collision_free_rate)
+                            >= rule.min_collision_free_rate
+                            && mean(rule.window, |f| f.formation_error) <= rule.max_formation_error;
+                        converged && performs
                     })
                 .then_some(self.level + 1)
             }
@@ -243,7 +294,7 @@ impl Curriculum {
         };
         self.level = to;
         self.steps_at_level = 0;
-        self.returns.clear();
+        self.recent.clear();
         self.transitions.push(transition.clone());
         Some(transition)
     }
@@ -328,34 +379,108 @@ mod tests {
         assert_eq!(sut.steps_per_level, vec![120, 0, 1000, 0, 0]);
     }
 
-    #[test]
-    fn the_adaptive_rule_waits_for_a_plateau_and_the_minimum_steps() {
-        let rule = EscalationRule {
+    fn figures(
+        episode_return: f64,
+        collision_free_rate: f64,
+        formation_error: f64,
+    ) -> LevelFigures {
+        LevelFigures {
+            episode_return,
+            collision_free_rate,
+            formation_error,
+        }
+    }
+
+    fn rule(max_level: usize) -> EscalationRule {
+        EscalationRule {
             epsilon: 0.05,
             window: 3,
             min_steps_per_level: 1000,
-            max_level: 1,
-        };
-        let mut sut = Curriculum::new(CurriculumPlan::Adaptive(rule), 0);
+            max_level,
+            ..EscalationRule::default()
+        }
+    }
+
+    #[test]
+    fn the_adaptive_rule_waits_for_a_plateau_and_the_minimum_steps() {
+        let mut sut = Curriculum::new(CurriculumPlan::Adaptive(rule(1)), 0);
         // Improving returns: no escalation even after the minimum steps.
         for (k, r) in [-100.0, -80.0, -60.0, -40.0, -30.0, -20.0]
             .iter()
             .enumerate()
         {
             assert_eq!(
-                sut.observe(500, Some(*r), 500 * (k as u64 + 1), k as u64),
+                sut.observe(
+                    500,
+                    Some(figures(*r, 1.0, 0.01)),
+                    500 * (k as u64 + 1),
+                    k as u64
+                ),
                 None
             );
         }
         // A plateau: 3 + 3 iterations within 5 %.
         let mut escalated = None;
         for k in 0..6 {
-            escalated = escalated.or(sut.observe(500, Some(-10.0), 0, 6 + k));
+            escalated = escalated.or(sut.observe(500, Some(figures(-10.0, 1.0, 0.01)), 0, 6 + k));
         }
         assert_eq!(escalated.map(|t| (t.from, t.to)), Some((0, 1)));
         // At max_level it stays.
         for k in 0..20 {
-            assert_eq!(sut.observe(500, Some(-10.0), 0, 20 + k), None);
+            assert_eq!(
+                sut.observe(500, Some(figures(-10.0, 1.0, 0.01)), 0, 20 + k),
+                None
+            );
         }
+    }
+
+    #[test]
+    fn a_falling_return_has_not_converged() {
+        let mut sut = Curriculum::new(CurriculumPlan::Adaptive(rule(1)), 0);
+        // From −10 to −20: a relative change of −1, below ε under the old signed rule.
+        for (k, r) in [-10.0, -10.0, -10.0, -20.0, -20.0, -20.0]
+            .iter()
+            .enumerate()
+        {
+            assert_eq!(
+                sut.observe(
+                    500,
+                    Some(figures(*r, 1.0, 0.01)),
+                    500 * (k as u64 + 1),
+                    k as u64
+                ),
+                None,
+                "iteration {k}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_flat_return_waits_for_the_team_to_be_collision_free_and_in_formation() {
+        let mut sut = Curriculum::new(CurriculumPlan::Adaptive(rule(2)), 0);
+        let mut k = 0u64;
+        let mut feed = |sut: &mut Curriculum, f: LevelFigures, n: usize| {
+            (0..n)
+                .filter_map(|_| {
+                    k += 1;
+                    sut.observe(500, Some(f), 500 * k, k)
+                })
+                .last()
+        };
+        assert_eq!(
+            feed(&mut sut, figures(-10.0, 0.5, 0.01), 12),
+            None,
+            "colliding"
+        );
+        assert_eq!(
+            feed(&mut sut, figures(-10.0, 1.0, 0.2), 12),
+            None,
+            "out of formation"
+        );
+        assert_eq!(
+            feed(&mut sut, figures(-10.0, 0.95, 0.04), 3).map(|t| t.to),
+            Some(1),
+            "both gates met over the last window"
+        );
     }
 }

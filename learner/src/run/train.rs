@@ -25,7 +25,7 @@ use std::time::Instant;
 use shm_schema::control::Mode;
 use shm_schema::rollout_chunk::EpisodeRecord;
 
-use crate::algo::curriculum::{Curriculum, MAX_LEVEL};
+use crate::algo::curriculum::{Curriculum, LevelFigures, MAX_LEVEL};
 use crate::algo::mappo::Mappo;
 use crate::run::checkpoint::{self, Checkpoint, TrainerState};
 use crate::run::config::{RolloutMode, RunConfig, cores};
@@ -140,8 +140,9 @@ impl Trainer {
     ) -> anyhow::Result<Self> {
         let net =
             checkpoint::network_for(&config.sim, config.mappo.per_agent_policies, config.seed)?;
+        let mut mappo = Mappo::new(config.mappo.clone(), net)?;
         if let Some(ckpt) = init {
-            ckpt.load_params(&net.params).with_context(|| {
+            ckpt.initialize(&mut mappo).with_context(|| {
                 format!(
                     "--init-from {}: its network ({}) does not fit this run's ({})",
                     ckpt.path.display(),
@@ -150,7 +151,6 @@ impl Trainer {
                 )
             })?;
         }
-        let mut mappo = Mappo::new(config.mappo.clone(), net)?;
         let mut trainer = Trainer {
             curriculum: Curriculum::new(config.curriculum.clone(), config.sim.scenario.level),
             rng: Pcg64Mcg::seed_from_u64(config.seed ^ 0x1ea7_0e72),
@@ -301,13 +301,18 @@ impl Trainer {
                     .filter(|e| e.level as usize == level)
                     .copied()
                     .collect();
-                let at_level_return = EpisodeMetrics::of(&at_level).episode_return;
-                if let Some(t) = self.curriculum.observe(
-                    per_iteration,
-                    at_level_return,
-                    self.env_steps,
-                    self.iteration,
-                ) {
+                let at_level = EpisodeMetrics::of(&at_level);
+                let figures = at_level.episode_return.map(|episode_return| LevelFigures {
+                    episode_return,
+                    collision_free_rate: at_level.collision_free_rate.unwrap_or(0.0),
+                    formation_error: at_level
+                        .formation_error_second_half
+                        .unwrap_or(f64::INFINITY),
+                });
+                if let Some(t) =
+                    self.curriculum
+                        .observe(per_iteration, figures, self.env_steps, self.iteration)
+                {
                     self.progress.suspend(|| {
                         tracing::info!(
                             from = t.from,
