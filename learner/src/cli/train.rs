@@ -36,8 +36,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub resume: Option<PathBuf>,
     /// Start the networks from this run's or file's parameters (fine-tuning, e.g. an MPE policy
-    /// in the MVE setting) instead of a fresh initialization; optimizer, value normalizer and
-    /// counters start fresh. Its observation layout must be this scenario's.
+    /// in the MVE setting) instead of a fresh initialization, with its value normalizer's
+    /// statistics (the critic predicts in their units); optimizer and counters start fresh. Its
+    /// observation layout must be this scenario's.
     #[arg(long, conflicts_with = "resume")]
     pub init_from: Option<PathBuf>,
     /// Actor processes (default: one per core).

@@ -256,6 +256,25 @@ impl Checkpoint {
         Ok(Tensor::from_slice(data, dims, &candle_core::Device::Cpu)?)
     }
 
+    /// Starts a fresh run's `mappo` from this checkpoint (`--init-from`, fine-tuning): its
+    /// parameters, and its value normalizer's statistics when both normalize the same way — the
+    /// critic's head predicts values in the normalizer's units, so a critic without its (μ, σ)
+    /// would start off by their scale. Optimizers and counters start fresh.
+    pub fn initialize(&self, mappo: &mut Mappo) -> anyhow::Result<()> {
+        self.load_params(&mappo.net.params)?;
+        if mappo.normalizer.kind() == self.state.normalizer_kind {
+            mappo.normalizer.restore(self.state.normalizer);
+        } else {
+            tracing::info!(
+                "--init-from {}: its value normalization is {:?}, this run's {:?}: the normalizer starts fresh",
+                self.path.display(),
+                self.state.normalizer_kind,
+                mappo.normalizer.kind()
+            );
+        }
+        Ok(())
+    }
+
     /// Restores networks, optimizers and normalizer into `mappo`.
     pub fn restore(&self, mappo: &mut Mappo) -> anyhow::Result<()> {
         if !self.tensors.keys().any(|k| k.starts_with("adam.")) {
@@ -483,6 +502,47 @@ mod tests {
         assert_eq!(ckpt.state.curriculum.level, 2);
         assert_eq!(ckpt.config, config);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_fine_tuning_run_starts_from_the_parameters_and_the_value_normalizer() {
+        let sim = sim::SimConfig::default();
+        let mut saved = mappo(&sim, 1);
+        saved.normalizer.restore(NormalizerState {
+            mean: -40.0,
+            mean_sq: 2000.0,
+            debias: 0.9,
+        });
+        let dir = temp_dir("init-from");
+        let state = state(&run_config(sim.clone()), &saved);
+        save(&dir.join(FILE_NAME), &saved.net, None, &state).unwrap();
+        let mut fresh = mappo(&sim, 2);
+        Checkpoint::load(&dir)
+            .unwrap()
+            .initialize(&mut fresh)
+            .unwrap();
+        assert_eq!(fresh.normalizer.stats(), saved.normalizer.stats());
+        assert_eq!(
+            all_values(
+                &fresh
+                    .net
+                    .params
+                    .vars()
+                    .iter()
+                    .map(|v| v.as_tensor().clone())
+                    .collect::<Vec<_>>()
+            ),
+            all_values(
+                &saved
+                    .net
+                    .params
+                    .vars()
+                    .iter()
+                    .map(|v| v.as_tensor().clone())
+                    .collect::<Vec<_>>()
+            )
+        );
+        assert_eq!(fresh.actor_adam.steps(), 0, "the optimizer starts fresh");
     }
 
     #[test]
