@@ -1,20 +1,24 @@
 //! The actor process: connects to its run's iceoryx2 services, receives weights, and streams
-//! rollout chunks written in place into loaned shared-memory samples (DESIGN.md "Data flow").
+//! rollout chunks written in place into loaned shared-memory samples (docs/ARCHITECTURE.md).
 //!
 //! The learner creates every service before it spawns the actors; an actor only opens them, so
 //! the quality-of-service settings are stated once, on the learner's side. What the actor does
-//! about the traps of `../shared/STACK-NOTES.md`:
+//! about iceoryx2's traps for a stream that must not lose samples:
 //!
-//! - no silent overflow: the learner's service has safe overflow off, and the publisher retries
+//! - no silent overflow (iceoryx2's default, safe overflow, overwrites the oldest sample
+//!   unannounced): the learner's service has safe overflow off, and the publisher retries
 //!   while the learner's buffer is full (backpressure: the actor waits), sleeping between tries
 //!   rather than spinning on the two cores;
-//! - no endless hang on a dead learner: the backpressure handler gives up (the send fails, the
-//!   actor exits with an error) when the learner process is gone or after a timeout;
-//! - no sample sent into the void at start-up: the actor waits for the first weights (proof the
+//! - no endless hang on a dead learner (a publisher blocked on a full buffer whose subscriber
+//!   died waits forever): the backpressure handler gives up (the send fails, the actor exits
+//!   with an error) when the learner process is gone or after a timeout;
+//! - no sample sent into the void at start-up (`send()` can reach 0 subscribers while the
+//!   subscriber's side is not attached yet): the actor waits for the first weights (proof the
 //!   learner is up) and for the learner's subscriber; its first chunk is sent again until the
 //!   subscriber has connected to the new publisher; a later send that reaches nobody is an
 //!   error, not a lost chunk;
-//! - no busy polling: waits block on event listeners.
+//! - no busy polling (a subscriber cannot block by itself, and polling processes on two cores
+//!   collapse throughput): waits block on event listeners.
 
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
@@ -56,11 +60,6 @@ pub struct ActorSettings {
 /// batch sizes a second thread does not pay (median of 3 runs of `bench transport`'s rollout:
 /// 80 k agent-steps/s with the default pool, 115 k with one thread).
 pub const PROCESS_ENV: &[(&str, &str)] = &[("CANDLE_NUM_THREADS", "1"), ("RAYON_NUM_THREADS", "1")];
-
-/// The seed of actor `actor_id`'s environments and sampling in a run seeded with `seed`.
-pub fn actor_seed(seed: u64, actor_id: u32) -> u64 {
-    sim::vec_env::episode_seed(seed, actor_id as usize, u64::MAX)
-}
 
 /// Runs the actor until the learner says stop (Ok) or goes away (Err).
 pub fn run(settings: &ActorSettings) -> Result<()> {

@@ -3,7 +3,8 @@
 //! [`Collector::fill`] writes T steps into a [`ChunkViewMut`] — in the actor process that is
 //! the loaned shared-memory sample itself: `VecEnv::step` writes observations, rewards, dones and
 //! masks straight into the chunk's slices, and the policy writes actions, log-probs and values
-//! beside them. The only copies are the GRU states at the chunk start and the one observation
+//! beside them — and, after a step whose time limit cut an episode, the critic's value of that
+//! episode's final state (`truncation_values`), from `VecEnv::truncated_shared_obs`. The only copies are the GRU states at the chunk start and the one observation
 //! that ends a chunk and starts the next (o_T of chunk k is o_0 of chunk k + 1), both a
 //! 1/(T + 1) fraction of the chunk or less. The same code runs in-process for tests, so a chunk
 //! that crossed shared memory can be compared with one made here.
@@ -24,10 +25,14 @@ use shm_schema::rollout_chunk::{ChunkDims, ChunkViewMut, EpisodeRecord};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
+use sim::vec_env::{Done, episode_seed};
 use sim::{EpisodeStats, SimConfig, StepBuffers, VecEnv, WorldParams};
 
 use crate::error::{Error, Result};
 use crate::policy::{ActorCritic, HIDDEN, ValueScale, log_softmax, sample_actions, zero_state};
+
+/// The `episode` argument of `episode_seed` whose seed starts an actor's action sampling.
+const SAMPLING_STREAM: u64 = u64::MAX - 2;
 
 /// What one actor collects.
 #[derive(Debug, Clone)]
@@ -39,8 +44,12 @@ pub struct CollectorSettings {
     pub steps: usize,
     /// Capacity of a chunk's episode section; more finished episodes wait for the next chunk.
     pub max_episodes: usize,
-    /// Seed of this actor's environments and action sampling.
+    /// The run's seed: its environments' episodes (`sim::VecEnv::part_of_run`) and, with
+    /// `first_env`, this actor's action sampling.
     pub seed: u64,
+    /// This actor's first environment in the run: it steps envs `first_env..first_env + envs`,
+    /// so a run's episodes are the same whatever number of actors shares them.
+    pub first_env: usize,
     /// Threads stepping the environments (a private pool, apart from candle's).
     pub sim_threads: usize,
     /// Separated per-agent policies instead of one shared.
@@ -118,9 +127,9 @@ impl Collector {
     pub fn new(settings: &CollectorSettings, policy_seed: u64) -> Result<Self> {
         let level = settings.config.scenario.level;
         let params = Arc::new(WorldParams::new(settings.config.clone())?);
-        let env = VecEnv::new(
+        let env = VecEnv::part_of_run(
             params,
-            settings.envs,
+            settings.first_env..settings.first_env + settings.envs,
             level,
             settings.seed,
             settings.sim_threads,
@@ -156,7 +165,11 @@ impl Collector {
             env,
             policy,
             value_scale: ValueScale::default(),
-            rng: Pcg64Mcg::seed_from_u64(settings.seed ^ 0x5eed_ac7e),
+            rng: Pcg64Mcg::seed_from_u64(episode_seed(
+                settings.seed,
+                settings.first_env,
+                SAMPLING_STREAM,
+            )),
             dims,
             level,
             starts: vec![true; rows],
@@ -259,7 +272,24 @@ impl Collector {
                     dones: &mut chunk.dones[t * e..(t + 1) * e],
                 },
             )?;
-            for (env, &done) in chunk.dones[t * e..(t + 1) * e].iter().enumerate() {
+            // What a truncated episode would still have earned: the critic's value of its final
+            // state, from the state the critic carried into it (before the resets below).
+            let truncation_values = &mut chunk.truncation_values[t * rows..(t + 1) * rows];
+            truncation_values.fill(0.0);
+            let dones = &chunk.dones[t * e..(t + 1) * e];
+            if self.distiller.is_none() && dones.contains(&(Done::Truncated as u8)) {
+                let mut values = vec![0.0; rows];
+                self.bootstrap(self.env.truncated_shared_obs(), rows, &mut values)?;
+                for (env, _) in dones
+                    .iter()
+                    .enumerate()
+                    .filter(|&(_, &done)| done == Done::Truncated as u8)
+                {
+                    let span = env * slots..(env + 1) * slots;
+                    truncation_values[span.clone()].copy_from_slice(&values[span]);
+                }
+            }
+            for (env, &done) in dones.iter().enumerate() {
                 self.starts[env * slots..(env + 1) * slots].fill(done != 0);
             }
             self.pending_episodes.extend(self.env.drain_finished());
@@ -483,6 +513,7 @@ mod tests {
             steps: 3,
             max_episodes: 2,
             seed: 1,
+            first_env: 0,
             sim_threads: 1,
             per_agent_policies: false,
             distill: None,

@@ -13,6 +13,7 @@
 //! | `actions`       | u32     | T · rows                       | action taken at step t |
 //! | `log_probs`     | f32     | T · rows                       | behaviour policy's log π(a_t \| o_t) |
 //! | `values`        | f32     | (T+1) · rows                   | critic's value of o_t (un-normalized); t = T bootstraps |
+//! | `truncation_values` | f32 | T · rows                       | critic's value of the final observation of an episode truncated after step t (0 elsewhere) |
 //! | `rewards`       | f32     | T · rows                       | reward of step t |
 //! | `dones`         | u8      | T · E                          | after step t: 0 running, 1 terminated, 2 truncated |
 //! | `active`        | u8      | (T+1) · rows                   | 1 present, 0 absent (death mask) at o_t |
@@ -119,6 +120,7 @@ pub struct ChunkLayout {
     pub actions: Section,
     pub log_probs: Section,
     pub values: Section,
+    pub truncation_values: Section,
     pub rewards: Section,
     pub dones: Section,
     pub active: Section,
@@ -160,6 +162,7 @@ impl ChunkLayout {
         let actions = cursor.place::<u32>(count(&[t, e, n])?)?;
         let log_probs = cursor.place::<f32>(count(&[t, e, n])?)?;
         let values = cursor.place::<f32>(count(&[t1, e, n])?)?;
+        let truncation_values = cursor.place::<f32>(count(&[t, e, n])?)?;
         let rewards = cursor.place::<f32>(count(&[t, e, n])?)?;
         let dones = cursor.place::<u8>(count(&[t, e])?)?;
         let active = cursor.place::<u8>(count(&[t1, e, n])?)?;
@@ -179,6 +182,7 @@ impl ChunkLayout {
             actions,
             log_probs,
             values,
+            truncation_values,
             rewards,
             dones,
             active,
@@ -222,6 +226,7 @@ pub struct ChunkView<'a> {
     pub actions: &'a [u32],
     pub log_probs: &'a [f32],
     pub values: &'a [f32],
+    pub truncation_values: &'a [f32],
     pub rewards: &'a [f32],
     pub dones: &'a [u8],
     pub active: &'a [u8],
@@ -240,6 +245,7 @@ pub struct ChunkViewMut<'a> {
     pub actions: &'a mut [u32],
     pub log_probs: &'a mut [f32],
     pub values: &'a mut [f32],
+    pub truncation_values: &'a mut [f32],
     pub rewards: &'a mut [f32],
     pub dones: &'a mut [u8],
     pub active: &'a mut [u8],
@@ -306,6 +312,7 @@ pub fn validate<'a>(
         ),
         log_probs: f32s(layout.log_probs),
         values: f32s(layout.values),
+        truncation_values: f32s(layout.truncation_values),
         rewards: f32s(layout.rewards),
         dones: bytes(layout.dones),
         active: bytes(layout.active),
@@ -336,6 +343,7 @@ pub fn carve<'a>(payload: &'a mut [u8], dims: &ChunkDims) -> Result<ChunkViewMut
     let actions = bytemuck::cast_slice_mut(take(layout.actions, 4));
     let log_probs = bytemuck::cast_slice_mut(take(layout.log_probs, 4));
     let values = bytemuck::cast_slice_mut(take(layout.values, 4));
+    let truncation_values = bytemuck::cast_slice_mut(take(layout.truncation_values, 4));
     let rewards = bytemuck::cast_slice_mut(take(layout.rewards, 4));
     let dones = take(layout.dones, 1);
     let active = take(layout.active, 1);
@@ -349,6 +357,7 @@ pub fn carve<'a>(payload: &'a mut [u8], dims: &ChunkDims) -> Result<ChunkViewMut
         actions,
         log_probs,
         values,
+        truncation_values,
         rewards,
         dones,
         active,

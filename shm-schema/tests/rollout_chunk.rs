@@ -76,6 +76,7 @@ fn sections(l: &ChunkLayout, teacher: bool) -> Vec<(&'static str, usize, usize)>
         s("actions", l.actions, 4),
         s("log_probs", l.log_probs, 4),
         s("values", l.values, 4),
+        s("truncation_values", l.truncation_values, 4),
         s("rewards", l.rewards, 4),
         s("dones", l.dones, 1),
         s("active", l.active, 1),
@@ -108,6 +109,7 @@ proptest! {
         prop_assert_eq!(l.shared_obs.len, t1 * rows * (obs * slots) as usize);
         prop_assert_eq!(l.actions.len, t * rows);
         prop_assert_eq!(l.values.len, t1 * rows);
+        prop_assert_eq!(l.truncation_values.len, t * rows);
         prop_assert_eq!(l.dones.len, t * envs as usize);
         prop_assert_eq!(l.active.len, t1 * rows);
         prop_assert_eq!(l.actor_hidden.len, rows * hidden as usize);

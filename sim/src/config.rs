@@ -56,8 +56,8 @@ pub enum NeighbourOrder {
     Packed,
 }
 
-/// One vehicle model for both settings (DESIGN.md "Kinematics"): wheelbase L > 0 is an
-/// Ackermann car commanded by (v_b, φ); L = 0 is a unicycle commanded by (v, ω).
+/// One vehicle model for both settings: wheelbase L > 0 is an Ackermann car commanded by
+/// (v_b, φ); L = 0 is a unicycle commanded by (v, ω).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct VehicleConfig {
@@ -356,7 +356,8 @@ pub struct DisconnectionConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScheduledDisconnection {
-    /// Decision step (0-based, counted from the episode start) at whose beginning it happens.
+    /// Decision step (0-based, counted from the episode start) from which the agent is absent:
+    /// it leaves after acting at step `step − 1`, so observation `step` no longer shows it.
     pub step: u32,
     /// Index of the agent that leaves.
     pub agent: usize,

@@ -1,7 +1,8 @@
 //! E environments stepped in parallel, writing into caller-provided buffers.
 //!
 //! The buffers' layout is fixed so that an actor can hand over the slices of a shared-memory
-//! sample itself, with no copy (DESIGN.md "Data flow"). Env e, slot i (row e·N_max + i):
+//! sample itself, with no copy (docs/ARCHITECTURE.md follows one chunk). Env e, slot i (row
+//! e·N_max + i):
 //!
 //! | buffer        | element | per env                        | row                         |
 //! |---------------|---------|--------------------------------|-----------------------------|
@@ -13,11 +14,24 @@
 //!
 //! Actions are one `u32` per env and slot (absent slots are ignored). An env whose episode ends
 //! is reset at once with the next seed of its sequence: the step's rewards and done flag belong
-//! to the finished episode, its observations to the new one. Statistics of finished episodes
-//! are collected by [`VecEnv::drain_finished`].
+//! to the finished episode, its observations to the new one. The shared observation of the
+//! final state of an episode the time limit cut stays readable until the next step
+//! ([`VecEnv::truncated_shared_obs`]): its value is what the cut episode would still have
+//! earned. Statistics of finished episodes are collected by [`VecEnv::drain_finished`].
 //!
 //! Env e's k-th episode uses seed `episode_seed(seed, e, k)`, and each env owns its generator,
-//! so results do not depend on the number of threads.
+//! so results do not depend on the number of threads. A run's actors each step a slice of the
+//! run's environments ([`VecEnv::part_of_run`]): there e is the env's index in the whole run, so
+//! the run's episodes do not depend on how many actors share them either.
+//!
+//! **Staggered starts** ([`VecEnv::part_of_run`]): were every env to start at t = 0 with the
+//! same time limit, a batch of fixed-length chunks would hold the same slice of every episode
+//! (forming from the spawn, cruising, arriving) and a learner's statistics would see one phase
+//! at a time. So env e's first episode is cut by truncation after u_e steps, u_e uniform in
+//! 1..=L (the episode length) and drawn from `episode_seed(seed, e, STAGGER)`; later episodes run
+//! their full length, so the envs stay spread over the episode. A cut first episode is a
+//! warm-up: it is truncated (its last value bootstraps, as any truncation) and not reported
+//! among the finished episodes.
 
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -29,6 +43,8 @@ use crate::world::{StepOutcome, World, WorldParams};
 
 /// Fewest envs a pool thread steps as one task (splitting finer costs more than it balances).
 const MIN_ENVS_PER_TASK: usize = 32;
+/// The `episode` argument of [`episode_seed`] whose seed draws an env's staggered first cut.
+const STAGGER: u64 = u64::MAX - 1;
 
 /// The `dones` value of an env after a step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -54,8 +70,14 @@ pub struct StepBuffers<'a> {
 pub struct VecEnv {
     params: Arc<WorldParams>,
     worlds: Vec<World>,
+    /// Each env's index in the run (its episodes' seeds).
+    run_index: Vec<usize>,
     episodes_started: Vec<u64>,
+    /// Each env's staggered first-episode cut, while its first episode runs.
+    first_cut: Vec<Option<u32>>,
     finished: Vec<Vec<EpisodeStats>>,
+    /// The shared observations of the last step's truncated episodes' final states.
+    truncated_shared_obs: Vec<f32>,
     seed: u64,
     pool: Option<rayon::ThreadPool>,
 }
@@ -83,10 +105,33 @@ impl VecEnv {
         seed: u64,
         threads: usize,
     ) -> Result<Self> {
-        if envs == 0 {
+        Self::build(params, 0..envs, level, seed, threads, false)
+    }
+
+    /// The envs `envs` (indices in the whole run) of a run seeded `seed`, with staggered first
+    /// episodes (module docs): what one of a run's actors steps.
+    pub fn part_of_run(
+        params: Arc<WorldParams>,
+        envs: std::ops::Range<usize>,
+        level: usize,
+        seed: u64,
+        threads: usize,
+    ) -> Result<Self> {
+        Self::build(params, envs, level, seed, threads, true)
+    }
+
+    fn build(
+        params: Arc<WorldParams>,
+        envs: std::ops::Range<usize>,
+        level: usize,
+        seed: u64,
+        threads: usize,
+        staggered: bool,
+    ) -> Result<Self> {
+        if envs.is_empty() {
             return Err(Error::config(
                 "envs",
-                envs,
+                envs.len(),
                 "a VecEnv needs at least one environment",
             ));
         }
@@ -97,9 +142,19 @@ impl VecEnv {
                 "at least one thread steps the environments",
             ));
         }
-        let worlds = (0..envs)
-            .map(|e| World::new(Arc::clone(&params), level, episode_seed(seed, e, 0)))
+        let run_index: Vec<usize> = envs.collect();
+        let worlds = run_index
+            .iter()
+            .map(|&e| World::new(Arc::clone(&params), level, episode_seed(seed, e, 0)))
             .collect::<Result<Vec<_>>>()?;
+        let length = params.config().scenario.episode_length;
+        let first_cut = run_index
+            .iter()
+            .map(|&e| {
+                let cut = 1 + (episode_seed(seed, e, STAGGER) % u64::from(length)) as u32;
+                (staggered && cut < length).then_some(cut)
+            })
+            .collect();
         let pool = if threads > 1 {
             Some(
                 rayon::ThreadPoolBuilder::new()
@@ -111,10 +166,17 @@ impl VecEnv {
         } else {
             None
         };
+        let envs = run_index.len();
         Ok(VecEnv {
+            truncated_shared_obs: vec![
+                0.0;
+                envs * params.layout.slots() * params.layout.shared_width()
+            ],
             params,
             worlds,
+            run_index,
             episodes_started: vec![1; envs],
+            first_cut,
             finished: vec![Vec::new(); envs],
             seed,
             pool,
@@ -180,9 +242,14 @@ impl VecEnv {
         let seed = self.seed;
         let work = env_steps(
             self.params.layout,
-            &mut self.worlds,
-            &mut self.episodes_started,
-            &mut self.finished,
+            EnvState {
+                worlds: &mut self.worlds,
+                run_index: &self.run_index,
+                episodes_started: &mut self.episodes_started,
+                first_cut: &mut self.first_cut,
+                finished: &mut self.finished,
+                truncated_shared_obs: &mut self.truncated_shared_obs,
+            },
             actions,
             out,
         )
@@ -193,6 +260,13 @@ impl VecEnv {
             Some(pool) => pool.install(run),
             None => run(),
         }
+    }
+
+    /// The shared observations (`shared_obs`'s layout) of the final states of the episodes that
+    /// the last step truncated: valid in the rows of the envs whose done is
+    /// [`Done::Truncated`], stale elsewhere.
+    pub fn truncated_shared_obs(&self) -> &[f32] {
+        &self.truncated_shared_obs
     }
 
     /// Statistics of the episodes that finished since the last call, in env order.
@@ -230,13 +304,25 @@ impl VecEnv {
     }
 }
 
+/// Every env's state, for splitting into [`EnvStep`]s.
+struct EnvState<'a> {
+    worlds: &'a mut [World],
+    run_index: &'a [usize],
+    episodes_started: &'a mut [u64],
+    first_cut: &'a mut [Option<u32>],
+    finished: &'a mut [Vec<EpisodeStats>],
+    truncated_shared_obs: &'a mut [f32],
+}
+
 /// One env's part of a step: its world and episode bookkeeping, its actions, and its rows of the
 /// caller's buffers.
 struct EnvStep<'a> {
-    env: usize,
+    run_index: usize,
     world: &'a mut World,
     episodes_started: &'a mut u64,
+    first_cut: &'a mut Option<u32>,
     finished: &'a mut Vec<EpisodeStats>,
+    truncated_shared_obs: &'a mut [f32],
     actions: &'a [u32],
     obs: &'a mut [f32],
     shared_obs: &'a mut [f32],
@@ -246,21 +332,33 @@ struct EnvStep<'a> {
 }
 
 impl EnvStep<'_> {
-    /// Steps the env and writes its rows; an episode that ended is recorded, and the env's next
+    /// Steps the env and writes its rows; an episode that ended is recorded (unless it was a
+    /// staggered warm-up), a truncated one's final shared observation kept, and the env's next
     /// episode of the run seeded `seed` begins.
     fn step(self, seed: u64) -> Result<()> {
         let world = self.world;
         let n = world.agents();
-        let outcome = world.step(&self.actions[..n], self.env)?;
+        let mut outcome = world.step(&self.actions[..n], self.run_index)?;
+        let warm_up =
+            outcome == StepOutcome::Running && self.first_cut.is_some_and(|cut| world.t() >= cut);
+        if warm_up {
+            outcome = StepOutcome::Truncated;
+        }
         world.learning_rewards(self.rewards);
         *self.done = match outcome {
             StepOutcome::Running => Done::Running,
             StepOutcome::Terminated => Done::Terminated,
             StepOutcome::Truncated => Done::Truncated,
         } as u8;
+        if outcome == StepOutcome::Truncated {
+            world.observe(self.obs, self.truncated_shared_obs, self.active);
+        }
         if outcome != StepOutcome::Running {
-            self.finished.push(world.episode_stats());
-            world.reset(episode_seed(seed, self.env, *self.episodes_started));
+            if !warm_up {
+                self.finished.push(world.episode_stats());
+            }
+            *self.first_cut = None;
+            world.reset(episode_seed(seed, self.run_index, *self.episodes_started));
             *self.episodes_started += 1;
         }
         world.observe(self.obs, self.shared_obs, self.active);
@@ -272,45 +370,40 @@ impl EnvStep<'_> {
 /// [`VecEnv::buffer_lengths`] gives for `layout`) into one [`EnvStep`] per env, in env order.
 fn env_steps<'a>(
     layout: ObsLayout,
-    worlds: &'a mut [World],
-    episodes_started: &'a mut [u64],
-    finished: &'a mut [Vec<EpisodeStats>],
+    state: EnvState<'a>,
     actions: &'a [u32],
     out: StepBuffers<'a>,
 ) -> impl IndexedParallelIterator<Item = EnvStep<'a>> {
     let (w, sw, slots) = (layout.width(), layout.shared_width(), layout.slots());
-    (
-        worlds.par_iter_mut(),
-        episodes_started.par_iter_mut(),
-        finished.par_iter_mut(),
+    let per_env = (
+        state.worlds.par_iter_mut(),
+        state.run_index.par_iter(),
+        state.episodes_started.par_iter_mut(),
+        state.first_cut.par_iter_mut(),
+        state.finished.par_iter_mut(),
+        state.truncated_shared_obs.par_chunks_mut(slots * sw),
+    );
+    let rows = (
         actions.par_chunks(slots),
         out.obs.par_chunks_mut(slots * w),
         out.shared_obs.par_chunks_mut(slots * sw),
         out.rewards.par_chunks_mut(slots),
         out.active.par_chunks_mut(slots),
         out.dones.par_iter_mut(),
-    )
+    );
+    (per_env.into_par_iter(), rows.into_par_iter())
         .into_par_iter()
-        .enumerate()
         .map(
             |(
-                env,
-                (
-                    world,
-                    episodes_started,
-                    finished,
-                    actions,
-                    obs,
-                    shared_obs,
-                    rewards,
-                    active,
-                    done,
-                ),
+                (world, &run_index, episodes_started, first_cut, finished, truncated_shared_obs),
+                (actions, obs, shared_obs, rewards, active, done),
             )| EnvStep {
-                env,
+                run_index,
                 world,
                 episodes_started,
+                first_cut,
                 finished,
+                truncated_shared_obs,
                 actions,
                 obs,
                 shared_obs,

@@ -353,6 +353,8 @@ impl World {
     }
 
     fn begin_episode(&mut self) {
+        self.disconnect_scheduled();
+        self.ideal_changed = false;
         self.reset_navigation_distances();
         self.update_formation_error();
         self.place_leader();
@@ -454,7 +456,7 @@ impl World {
         }
         self.last_actions.copy_from_slice(actions);
 
-        self.disconnect_due();
+        self.ideal_changed = false;
         let team_way = (cfg.reward.navigation_credit == NavigationCredit::OwnMove).then(|| {
             self.centres_before.copy_from_slice(&self.centres);
             self.centroid_way_to_destination()
@@ -545,12 +547,18 @@ impl World {
             self.normalized_formation_error(),
             arrived,
         );
+        // Agents leave between decisions: one that leaves at step s acted (and moved) at step
+        // s − 1 and is absent from observation s on, so no action of it is ever discarded.
+        if outcome == StepOutcome::Running {
+            self.disconnect_scheduled();
+            self.disconnect_at_random();
+        }
         Ok(outcome)
     }
 
-    fn disconnect_due(&mut self) {
+    /// The schedule's disconnections at the current step.
+    fn disconnect_scheduled(&mut self) {
         let p = Arc::clone(&self.params);
-        self.ideal_changed = false;
         while let Some(&(step, agent)) = p.schedule.get(self.next_scheduled) {
             if step > self.t {
                 break;
@@ -560,6 +568,11 @@ impl World {
                 self.disconnect(agent);
             }
         }
+    }
+
+    /// With probability `disconnection.random_rate`, one active agent leaves.
+    fn disconnect_at_random(&mut self) {
+        let p = Arc::clone(&self.params);
         let d = &p.config.disconnection;
         if d.random_rate > 0.0
             && self.active_count() > d.min_agents
@@ -704,7 +717,10 @@ impl World {
     }
 
     /// Writes every slot's observation (N_max rows of `layout.width()`), shared observation
-    /// (N_max rows of `layout.shared_width()`) and active mask (N_max entries).
+    /// (N_max rows of `layout.shared_width()`) and active mask (N_max entries). The mask is 1
+    /// for an agent that acts: 0 for one that left, and for a car frozen where it crashed
+    /// (`vehicle.on_collision = "freeze"`), which stays in the world as an obstacle, seen by the
+    /// others, but whose actions do nothing — a learner trains on neither.
     pub fn observe(&mut self, obs: &mut [f32], shared: &mut [f32], active: &mut [u8]) {
         for i in 0..self.vehicles.len() {
             if self.active[i] {
@@ -726,6 +742,11 @@ impl World {
         };
         p.observations
             .write(&scene, &mut self.rng, obs, shared, active);
+        for (acts, &frozen) in active.iter_mut().zip(&self.frozen) {
+            if frozen {
+                *acts = 0;
+            }
+        }
     }
 
     /// The targets agent i's lidar can see: obstacles within reach and the other active agents.

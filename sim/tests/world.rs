@@ -576,14 +576,16 @@ fn scheduled_disconnection_masks_the_agent_and_switches_the_ideal_formation() {
     for t in 0..8u32 {
         world.step(&[1; 5], 0).unwrap();
         b.observe(&mut world);
+        // An agent scheduled at step s leaves after acting at step s − 1: observation s (the
+        // one after s steps) no longer shows it.
         let expected_team = match t + 1 {
-            0..=3 => 5,
-            4..=6 => 4,
+            0..=2 => 5,
+            3..=5 => 4,
             _ => 3,
         };
         assert_eq!(world.active_count(), expected_team, "after step {}", t + 1);
         assert_eq!(world.ideal().unwrap().len(), expected_team);
-        assert_eq!(world.ideal_changed(), t == 3 || t == 6);
+        assert_eq!(world.ideal_changed(), t + 1 == 3 || t + 1 == 6);
     }
     assert_eq!(b.active, vec![0, 1, 0, 1, 1]);
     assert!(

@@ -5,7 +5,6 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use actors::actor::actor_seed;
 use actors::rollout::{Collector, CollectorSettings};
 use learner::run::launch::ActorLaunch;
 use learner::run::transport::{ActorCommand, Transport, TransportError, TransportSettings};
@@ -55,7 +54,8 @@ fn local_collector(l: &ActorLaunch, actor: u32) -> Collector {
         envs: l.envs,
         steps: l.steps,
         max_episodes: l.max_episodes,
-        seed: actor_seed(l.seed, actor),
+        seed: l.seed,
+        first_env: actor as usize * l.envs,
         sim_threads: l.sim_threads,
         per_agent_policies: l.per_agent_policies,
         distill: None,

@@ -1,42 +1,73 @@
 //! Generalized advantage estimation (Schulman et al. 2016), per agent row of a rollout chunk.
 //!
-//! δ_t = r_t + γ V(o_{t+1}) m_t − V(o_t) and A_t = Σ_{l ≥ 0} (γλ)^l δ_{t+l} Π_{k<l} m_{t+k},
-//! where m_t = 0 when the episode ended after step t (computed backwards:
-//! A_t = δ_t + γλ m_t A_{t+1}); the chunk's last value V(o_T) bootstraps the tail. Value targets
-//! are A_t + V(o_t). An episode cut by the time limit is treated as ended, as the MAPPO reference
-//! does: the observation after the last step is the next episode's first, whose value is not
-//! the cut episode's continuation.
+//! δ_t = r_t + γ V_next − V(o_t) and A_t = δ_t + γλ c_t A_{t+1} (computed backwards), value
+//! targets A_t + V(o_t), where what follows step t decides V_next and whether the sum goes on
+//! (c_t = 1) or stops (c_t = 0):
+//!
+//! | after step t | V_next | c_t |
+//! |---|---|---|
+//! | the episode goes on and the agent is still present | V(o_{t+1}) | 1 |
+//! | the episode was **terminated** (the team arrived) | 0 | 0 |
+//! | the episode was **truncated** by the time limit | V(s_T), the critic's value of the final observation | 0 |
+//! | the agent left (disconnected, or a crashed car frozen in place): active at t, not at t + 1 | 0 | 0 |
+//!
+//! A truncated episode would have gone on: its continuation is worth V(s_T), which the actor
+//! computes before the environment resets (the chunk's `truncation_values`); treating it as an
+//! end (as the MAPPO reference does) teaches the critic that the time limit is a wall, and in the
+//! many episodes that end by the limit biases every advantage near it. An agent that leaves
+//! has nothing after its last step; bootstrapping it from the value of its zeroed slot would
+//! use a number no loss ever trained. The chunk's last value V(o_T) bootstraps its tail.
 
-/// Advantages and value targets of one chunk.
-///
-/// `rewards` is T·rows, `values` (T+1)·rows (un-normalized), `dones` T·envs (nonzero: the
-/// episode of that environment ended after step t); rows are `env · slots + slot`.
-/// Writes T·rows advantages and targets.
-#[allow(clippy::too_many_arguments)]
+/// One chunk's inputs to [`advantages`]; rows are `env · slots + slot`.
+#[derive(Debug, Clone, Copy)]
+pub struct ChunkReturns<'a> {
+    /// T·rows rewards.
+    pub rewards: &'a [f32],
+    /// (T+1)·rows values of the observations (un-normalized).
+    pub values: &'a [f32],
+    /// T·rows values of the final observation of an episode truncated after step t (read only
+    /// where that environment's done is 2).
+    pub truncation_values: &'a [f32],
+    /// T·envs: 0 running, 1 terminated, 2 truncated after step t.
+    pub dones: &'a [u8],
+    /// (T+1)·rows: 1 where the agent is present at o_t.
+    pub active: &'a [u8],
+    pub slots: usize,
+}
+
+/// Writes T·rows advantages and value targets of `chunk`.
 pub fn advantages(
-    rewards: &[f32],
-    values: &[f32],
-    dones: &[u8],
-    slots: usize,
+    chunk: &ChunkReturns<'_>,
     gamma: f32,
     lambda: f32,
     out_advantages: &mut [f32],
     out_targets: &mut [f32],
 ) {
+    let ChunkReturns {
+        rewards,
+        values,
+        truncation_values,
+        dones,
+        active,
+        slots,
+    } = *chunk;
     let rows = values.len() - rewards.len();
     let steps = rewards.len() / rows.max(1);
     let envs = rows / slots.max(1);
     debug_assert_eq!(dones.len(), steps * envs);
+    debug_assert_eq!(active.len(), (steps + 1) * rows);
+    debug_assert_eq!(truncation_values.len(), steps * rows);
     let mut next = vec![0.0f32; rows];
     for t in (0..steps).rev() {
         for row in 0..rows {
             let i = t * rows + row;
-            let continues = if dones[t * envs + row / slots] == 0 {
-                1.0
-            } else {
-                0.0
+            let (next_value, continues) = match dones[t * envs + row / slots] {
+                1 => (0.0, 0.0),
+                2 => (truncation_values[i], 0.0),
+                _ if active[i + rows] == 0 => (0.0, 0.0),
+                _ => (values[i + rows], 1.0),
             };
-            let delta = rewards[i] + gamma * values[i + rows] * continues - values[i];
+            let delta = rewards[i] + gamma * next_value - values[i];
             next[row] = delta + gamma * lambda * continues * next[row];
             out_advantages[i] = next[row];
             out_targets[i] = next[row] + values[i];
@@ -49,23 +80,38 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    /// The sum of discounted TD errors, straight from the definition.
-    fn brute_force(r: &[f32], v: &[f32], d: &[u8], slots: usize, g: f32, l: f32) -> Vec<f32> {
-        let rows = v.len() - r.len();
-        let steps = r.len() / rows;
-        let mut out = vec![0.0; r.len()];
+    /// What follows step k of `row`, straight from the table in the module doc: the value to
+    /// bootstrap from and whether the episode of this agent goes on.
+    fn after(c: &ChunkReturns<'_>, rows: usize, k: usize, row: usize) -> (f64, bool) {
+        let i = k * rows + row;
+        let done = c.dones[k * (rows / c.slots) + row / c.slots];
+        if done == 1 {
+            (0.0, false)
+        } else if done == 2 {
+            (c.truncation_values[i] as f64, false)
+        } else if c.active[i + rows] == 0 {
+            (0.0, false)
+        } else {
+            (c.values[i + rows] as f64, true)
+        }
+    }
+
+    /// The sum of discounted TD errors, forward from each step to the end of its episode.
+    fn brute_force(c: &ChunkReturns<'_>, g: f64, l: f64) -> Vec<f32> {
+        let rows = c.values.len() - c.rewards.len();
+        let steps = c.rewards.len() / rows;
+        let mut out = vec![0.0; c.rewards.len()];
         for row in 0..rows {
             for t in 0..steps {
                 let (mut sum, mut weight) = (0.0f64, 1.0f64);
                 for k in t..steps {
                     let i = k * rows + row;
-                    let ends = d[k * (rows / slots) + row / slots] != 0;
-                    let next = if ends { 0.0 } else { v[i + rows] as f64 };
-                    sum += weight * (r[i] as f64 + g as f64 * next - v[i] as f64);
-                    if ends {
+                    let (next, goes_on) = after(c, rows, k, row);
+                    sum += weight * (c.rewards[i] as f64 + g * next - c.values[i] as f64);
+                    if !goes_on {
                         break;
                     }
-                    weight *= (g * l) as f64;
+                    weight *= g * l;
                 }
                 out[t * rows + row] = sum as f32;
             }
@@ -86,10 +132,20 @@ mod tests {
             let rows = envs * slots;
             let r: Vec<f32> = (0..steps * rows).map(|_| rng.random_range(-1.0..1.0)).collect();
             let v: Vec<f32> = (0..(steps + 1) * rows).map(|_| rng.random_range(-5.0..5.0)).collect();
+            let tv: Vec<f32> = (0..steps * rows).map(|_| rng.random_range(-5.0..5.0)).collect();
             let d: Vec<u8> = (0..steps * envs).map(|_| [0, 0, 0, 1, 2][rng.random_range(0..5)]).collect();
+            let active: Vec<u8> = (0..(steps + 1) * rows).map(|_| (rng.random_range(0..6) > 0) as u8).collect();
+            let chunk = ChunkReturns {
+                rewards: &r,
+                values: &v,
+                truncation_values: &tv,
+                dones: &d,
+                active: &active,
+                slots,
+            };
             let (mut a, mut targets) = (vec![0.0; r.len()], vec![0.0; r.len()]);
-            advantages(&r, &v, &d, slots, 0.99, 0.95, &mut a, &mut targets);
-            let expected = brute_force(&r, &v, &d, slots, 0.99, 0.95);
+            advantages(&chunk, 0.99, 0.95, &mut a, &mut targets);
+            let expected = brute_force(&chunk, 0.99, 0.95);
             for i in 0..r.len() {
                 prop_assert!((a[i] - expected[i]).abs() < 1e-4, "{i}: {} vs {}", a[i], expected[i]);
                 prop_assert!((targets[i] - a[i] - v[i]).abs() < 1e-5);
@@ -101,16 +157,52 @@ mod tests {
     fn lambda_one_without_ends_gives_the_discounted_return_minus_the_value() {
         // One row, rewards 1, values 0 except the bootstrap 10: A_0 = 1 + γ + γ² + γ³·10.
         let (mut a, mut t) = (vec![0.0; 3], vec![0.0; 3]);
-        advantages(
-            &[1.0; 3],
-            &[0.0, 0.0, 0.0, 10.0],
-            &[0; 3],
-            1,
-            0.5,
-            1.0,
-            &mut a,
-            &mut t,
-        );
+        let chunk = ChunkReturns {
+            rewards: &[1.0; 3],
+            values: &[0.0, 0.0, 0.0, 10.0],
+            truncation_values: &[0.0; 3],
+            dones: &[0; 3],
+            active: &[1; 4],
+            slots: 1,
+        };
+        advantages(&chunk, 0.5, 1.0, &mut a, &mut t);
         assert!((a[0] - (1.0 + 0.5 + 0.25 + 1.25)).abs() < 1e-6);
+    }
+
+    /// One environment of two agents over six steps, λ = 1, γ = 0.5, every reward 1 and every
+    /// value 0 except where said: episode A is truncated after step 1 (the final observation
+    /// worth 8), episode B arrives after step 3, episode C runs from step 4 to the chunk's end
+    /// (bootstrap V(o_6) = 4); agent 1 disconnects after step 4. By hand:
+    /// - agent 0: A_0 = 1 + ½(1 + ½·8) = 3.5, A_1 = 1 + ½·8 = 5 (truncation: V(s_T), not 0);
+    ///   A_2 = 1 + ½ = 1.5, A_3 = 1 (arrival: nothing after); A_4 = 1 + ½(1 + ½·4) = 2.5,
+    ///   A_5 = 1 + ½·4 = 3.
+    /// - agent 1: as agent 0 up to step 3; A_4 = 1 (it leaves: no bootstrap); at step 5 it is
+    ///   absent, nothing follows either (A_5 = 1), and the sample is masked out of every loss.
+    #[test]
+    fn a_truncation_bootstraps_an_arrival_ends_and_a_departure_ends_the_agents_return() {
+        let (steps, rows) = (6, 2);
+        let mut values = vec![0.0f32; (steps + 1) * rows];
+        values[steps * rows] = 4.0;
+        values[steps * rows + 1] = 4.0;
+        let mut truncation_values = vec![0.0f32; steps * rows];
+        truncation_values[rows] = 8.0;
+        truncation_values[rows + 1] = 8.0;
+        let mut active = vec![1u8; (steps + 1) * rows];
+        active[5 * rows + 1] = 0;
+        active[6 * rows + 1] = 0;
+        let chunk = ChunkReturns {
+            rewards: &[1.0; 12],
+            values: &values,
+            truncation_values: &truncation_values,
+            dones: &[0, 2, 0, 1, 0, 0],
+            active: &active,
+            slots: 2,
+        };
+        let (mut a, mut t) = (vec![0.0; steps * rows], vec![0.0; steps * rows]);
+        advantages(&chunk, 0.5, 1.0, &mut a, &mut t);
+        let agent = |slot: usize| -> Vec<f32> { (0..steps).map(|k| a[k * rows + slot]).collect() };
+        assert_eq!(agent(0), [3.5, 5.0, 1.5, 1.0, 2.5, 3.0]);
+        assert_eq!(agent(1), [3.5, 5.0, 1.5, 1.0, 1.0, 1.0]);
+        assert_eq!(brute_force(&chunk, 0.5, 1.0), a);
     }
 }

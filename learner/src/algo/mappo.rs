@@ -2,7 +2,9 @@
 //! Multi-Agent Games"), as the paper trains its formation policies (§IV-A): one update, top to
 //! bottom.
 //!
-//! 1. **Advantages** (`gae`): per agent row of every chunk, with the values the actors stored.
+//! 1. **Advantages** (`gae`): per agent row of every chunk, with the values the actors stored;
+//!    a time-limit truncation bootstraps from the final observation's value, an arrival and an
+//!    agent's departure end its return.
 //! 2. **Value normalization** (`popart`): the batch's targets update (μ, σ); PopArt rescales the
 //!    critic's head so its predictions are preserved.
 //! 3. **Recurrent data chunks** (`sequences`): every rollout chunk of T steps is cut into T / L
@@ -408,16 +410,15 @@ impl Mappo {
         let mut targets = Vec::with_capacity(chunks.len());
         for k in chunks {
             let (mut a, mut g) = (vec![0.0; steps * rows], vec![0.0; steps * rows]);
-            gae::advantages(
-                k.rewards,
-                k.values,
-                k.dones,
-                d.slots as usize,
-                c.gamma,
-                c.gae_lambda,
-                &mut a,
-                &mut g,
-            );
+            let returns = gae::ChunkReturns {
+                rewards: k.rewards,
+                values: k.values,
+                truncation_values: k.truncation_values,
+                dones: k.dones,
+                active: k.active,
+                slots: d.slots as usize,
+            };
+            gae::advantages(&returns, c.gamma, c.gae_lambda, &mut a, &mut g);
             advantages.push(a);
             targets.push(g);
         }
@@ -909,6 +910,7 @@ mod tests {
             steps,
             max_episodes: 6,
             seed: 4,
+            first_env: 0,
             sim_threads: 1,
             per_agent_policies: per_agent,
             distill: None,

@@ -1054,6 +1054,7 @@ mod tests {
             steps: 30,
             max_episodes: 2,
             seed: 5,
+            first_env: 0,
             sim_threads: 1,
             per_agent_policies: false,
             distill: None,

@@ -12,7 +12,7 @@ use std::ffi::OsString;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use actors::actor::{ActorSettings, actor_seed};
+use actors::actor::ActorSettings;
 use actors::policy::{ActorCritic, HIDDEN, ValueScale};
 use actors::rollout::{Behaviour, CollectorSettings, DistillSettings};
 use shm_schema::rollout_chunk::ChunkDims;
@@ -115,7 +115,8 @@ impl ActorLaunch {
             envs: self.envs,
             steps: self.steps,
             max_episodes: self.max_episodes,
-            seed: actor_seed(self.seed, actor_id),
+            seed: self.seed,
+            first_env: actor_id as usize * self.envs,
             sim_threads: self.sim_threads,
             per_agent_policies: self.per_agent_policies,
             distill,

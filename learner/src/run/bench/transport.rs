@@ -320,6 +320,7 @@ fn rollout(args: &TransportBench) -> anyhow::Result<Line> {
         steps: 10,
         max_episodes: 16,
         seed: 1,
+        first_env: 0,
         sim_threads: 1,
         per_agent_policies: false,
         distill: None,
