@@ -6,20 +6,13 @@
 
 pub mod actor;
 pub mod baselines;
-mod cpu_storage;
-mod dense;
 pub mod drive;
 mod error;
-mod gru;
-mod layer_norm;
-mod matrix;
-#[cfg(test)]
-mod op_checks;
+mod ops;
 pub mod policy;
 mod policy_controller;
 mod random;
 pub mod rollout;
-mod vector_math;
 
 pub use error::{Error, Result};
 pub use policy_controller::{PolicyController, slot_seed};

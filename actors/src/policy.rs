@@ -241,7 +241,7 @@ impl LayerNorm {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        crate::layer_norm::layer_norm(x, &self.gain, &self.bias, LAYER_NORM_EPS)
+        crate::ops::layer_norm(x, &self.gain, &self.bias, LAYER_NORM_EPS)
     }
 }
 
@@ -276,9 +276,9 @@ impl Gru {
     }
 
     /// All states over a time-major sequence (`RecurrentNet::sequence`), as one fused op
-    /// (`crate::gru`).
+    /// (`crate::ops::gru_sequence`).
     fn sequence(&self, x: &Tensor, h0: &Tensor, masks: &Tensor) -> candle_core::Result<Tensor> {
-        crate::gru::gru_sequence(
+        crate::ops::gru_sequence(
             x,
             h0,
             (&self.input.weight, &self.input.bias),
@@ -367,7 +367,7 @@ impl RecurrentNet {
             .input_norm
             .forward(&x.broadcast_mul(&self.input_scale)?)?;
         for (linear, norm) in &self.layers {
-            y = crate::dense::dense_relu_norm(
+            y = crate::ops::dense_relu_norm(
                 &y,
                 &linear.weight,
                 &linear.bias,

@@ -9,8 +9,8 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
-use crate::cpu_storage::elements;
-use crate::vector_math::{dot, squared_deviation, sum, vectorized};
+use super::cpu_storage::elements;
+use super::vector_math::{dot, squared_deviation, sum, vectorized};
 
 /// The op's name in errors.
 const OP: &str = "layer norm";
@@ -249,7 +249,7 @@ impl CustomOp3 for Backward {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::op_checks::{Gaussian, assert_close, assert_same_gradients};
+    use crate::ops::op_checks::{Gaussian, assert_close, assert_same_gradients};
     use candle_core::{DType, Device};
 
     #[test]

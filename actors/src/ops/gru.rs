@@ -26,9 +26,9 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use faer::{Accum, MatMut, MatRef};
 use std::sync::Mutex;
 
-use crate::cpu_storage::elements;
-use crate::matrix::{product, strided, strided_mut};
-use crate::vector_math::{sigmoid, tanh, vectorized};
+use super::cpu_storage::elements;
+use super::matrix::{product, strided, strided_mut};
+use super::vector_math::{sigmoid, tanh, vectorized};
 
 /// The op's name in errors.
 const OP: &str = "gru";
@@ -496,7 +496,7 @@ impl CustomOp3 for Backward<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::op_checks::{
+    use crate::ops::op_checks::{
         Gaussian, assert_close, assert_finite_differences, assert_same_gradients,
     };
     use candle_core::{D, DType, Device, Var};

@@ -12,10 +12,10 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use faer::{Accum, MatMut, MatRef};
 use std::sync::Mutex;
 
-use crate::cpu_storage::elements;
-use crate::layer_norm::{BackwardScratch, normalize_row};
-use crate::matrix::{product, strided, strided_mut};
-use crate::vector_math::vectorized;
+use super::cpu_storage::elements;
+use super::layer_norm::{BackwardScratch, normalize_row};
+use super::matrix::{product, strided, strided_mut};
+use super::vector_math::vectorized;
 
 /// The op's name in errors.
 const OP: &str = "dense layer";
@@ -248,7 +248,7 @@ impl CustomOp3 for Backward<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::op_checks::{
+    use crate::ops::op_checks::{
         Gaussian, assert_close, assert_finite_differences, assert_same_gradients,
     };
     use candle_core::{DType, Device, Var};
