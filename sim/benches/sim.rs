@@ -10,7 +10,8 @@ use sim::lidar::{Circle, Lidar, Nearest, ObstacleGrid, Target};
 use sim::{SimConfig, StepBuffers, VecEnv, WorldParams};
 
 fn lidar_scan(c: &mut Criterion) {
-    // 50 obstacles scattered around the agent (the STACK-NOTES comparison), 60 rays of 2 m.
+    // 50 obstacles scattered around the agent, 60 rays of 2 m: at 50 circles, culling by
+    // distance before casting beat both brute force and a BVH.
     let circles: Vec<Circle> = (0..50)
         .map(|k| {
             let a = k as f32 * 2.399;

@@ -2,7 +2,7 @@
 //! ideal shapes.
 //!
 //! E(p, q) = min over rotations Γ and translations t of ‖p − (I ⊗ Γ) q − 1 ⊗ t‖². In 2-D it has a
-//! closed form (DESIGN.md): with both sets centred on their centroids (p̃, q̃) and points read as
+//! closed form: with both sets centred on their centroids (p̃, q̃) and points read as
 //! complex numbers, the best rotation is arg z with z = Σ conj(q̃_i)·p̃_i, and
 //!
 //! E = Σ|p̃_i|² + Σ|q̃_i|² − 2|z|.

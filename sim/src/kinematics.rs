@@ -1,4 +1,4 @@
-//! One vehicle model with wheelbase L (paper §IV-D, DESIGN.md "Kinematics").
+//! One vehicle model with wheelbase L (paper §IV-D).
 //!
 //! The state is the rear-axle position (x, y), the heading θ, the speed v and the steering s.
 //! For L > 0 (Ackermann, the MVE cars) s is the steering angle φ and the yaw rate is

@@ -41,7 +41,8 @@ pub struct Thresholds {
     pub circulation: f32,
     /// E/G under which the team counts as formed. (default 0.02, our choice.)
     pub formed: f64,
-    /// E/G over which a formed team forms again. (default 0.05, the convergence bar.)
+    /// E/G over which a formed team forms again. (default 0.05, the E/G under which a trained
+    /// policy counts as converged at curriculum level 3.)
     pub unformed: f64,
     /// Speed of the slots in navigation and along streamlines, a fraction of v_max.
     /// (default 0.9, our choice, as the leader-follower task's leader: room to catch up with a

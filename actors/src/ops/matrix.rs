@@ -3,7 +3,8 @@
 use faer::{Accum, MatMut, MatRef, Par};
 
 /// dst (= or +=) lhs · rhs, on one thread: the learner and the actors each give the network one
-/// core (`../shared/STACK-NOTES.md`).
+/// core, and at the networks' sizes waking a thread pool costs more than the product (candle's
+/// gemm took ~17 µs for a tiny matmul when it woke the rayon pool, ~0.5 µs on one thread).
 pub fn product(dst: MatMut<'_, f32>, accum: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
     faer::linalg::matmul::matmul(dst, accum, lhs, rhs, 1.0, Par::Seq);
 }
