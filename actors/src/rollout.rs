@@ -102,6 +102,8 @@ struct Distiller {
     teachers: Vec<Teacher>,
     behaviour: Behaviour,
     temperature: f64,
+    /// Per environment, the teacher that labelled its last step (None before the first).
+    labeller: Vec<Option<usize>>,
 }
 
 /// A policy's rollouts over one `VecEnv`, chunk after chunk.
@@ -381,17 +383,38 @@ impl Collector {
         let x = self.policy.batch(obs, rows)?;
         let (logits, actor_h) = self.policy.actor_sequence(&x, &self.actor_h, &mask, 1)?;
         self.actor_h = actor_h.detach();
-        self.starts.fill(false);
+        let starts = std::mem::replace(&mut self.starts, vec![false; rows]);
         let student = log_softmax(&logits)?.flatten_all()?.to_vec1::<f32>()?;
 
         let actions = self.dims.actions as usize;
         let slots = self.dims.slots as usize;
+        // Which teacher labels each environment: the one for the team present. A teacher that
+        // takes over an environment (its team just shrank) starts there from a fresh state, as
+        // at an episode start: the state it carried was built on a team it was not trained for.
+        let mut labellers = Vec::with_capacity(active.len() / slots);
+        for (env, present) in active.chunks_exact(slots).enumerate() {
+            let n = present.iter().filter(|&&a| a != 0).count();
+            let Some(k) = distiller.teachers.iter().position(|t| t.agents == n) else {
+                return Err(Error::Distillation(format!(
+                    "environment {env} has {n} agents present and no teacher is for {n} agents"
+                )));
+            };
+            labellers.push(k);
+        }
+        let mut takes_over = vec![starts; distiller.teachers.len()];
+        for (env, &k) in labellers.iter().enumerate() {
+            if distiller.labeller[env].is_some_and(|before| before != k) {
+                takes_over[k][env * slots..(env + 1) * slots].fill(true);
+            }
+            distiller.labeller[env] = Some(k);
+        }
         // Per teacher: the labels softmax(logits / τ), and its own log-probabilities (τ = 1)
         // only where it drives.
         let teacher_drives = distiller.behaviour == Behaviour::Teacher;
         let mut own = Vec::with_capacity(distiller.teachers.len());
         let mut tempered = Vec::with_capacity(distiller.teachers.len());
-        for teacher in &mut distiller.teachers {
+        for (teacher, resets) in distiller.teachers.iter_mut().zip(&takes_over) {
+            let mask = self.policy.masks(resets)?;
             let (logits, h) = teacher.net.actor_sequence(&x, &teacher.h, &mask, 1)?;
             teacher.h = h.detach();
             if teacher_drives {
@@ -406,13 +429,7 @@ impl Collector {
             );
         }
         let mut behaviour = student;
-        for (env, present) in active.chunks_exact(slots).enumerate() {
-            let n = present.iter().filter(|&&a| a != 0).count();
-            let Some(k) = distiller.teachers.iter().position(|t| t.agents == n) else {
-                return Err(Error::Distillation(format!(
-                    "environment {env} has {n} agents present and no teacher is for {n} agents"
-                )));
-            };
+        for (env, &k) in labellers.iter().enumerate() {
             let span = env * slots * actions..(env + 1) * slots * actions;
             labels[span.clone()].copy_from_slice(&tempered[k][span.clone()]);
             if teacher_drives {
@@ -476,6 +493,7 @@ impl Distiller {
             teachers,
             behaviour: settings.behaviour,
             temperature: settings.temperature as f64,
+            labeller: vec![None; rows / scenario.slots()],
         })
     }
 }
@@ -504,6 +522,94 @@ pub fn record(s: &EpisodeStats) -> EpisodeRecord {
 mod tests {
     use super::*;
     use shm_schema::rollout_chunk::{ChunkLayout, carve};
+
+    fn teacher(agents: usize, seed: u64) -> TeacherPolicy {
+        let config = SimConfig {
+            agents,
+            max_agents: Some(3),
+            ..SimConfig::default()
+        };
+        let net =
+            ActorCritic::for_scenario(&WorldParams::new(config.clone()).unwrap(), false, seed)
+                .unwrap();
+        let mut params = vec![0.0; net.params.len()];
+        net.params.write_flat(&mut params).unwrap();
+        TeacherPolicy {
+            agents,
+            config,
+            per_agent_policies: false,
+            params,
+        }
+    }
+
+    /// After agent 0 leaves (absent from observation 3 on), the 2-agent teacher labels the
+    /// environment from a fresh state, not from one it built on three agents' observations.
+    #[test]
+    fn a_teacher_that_takes_over_a_shrunk_team_labels_it_from_a_fresh_state() {
+        let mut config = SimConfig {
+            agents: 3,
+            max_agents: Some(3),
+            ..SimConfig::default()
+        };
+        config.disconnection.schedule =
+            vec![sim::config::ScheduledDisconnection { step: 3, agent: 0 }];
+        let teachers = vec![teacher(3, 1), teacher(2, 2)];
+        let settings = CollectorSettings {
+            config,
+            envs: 1,
+            steps: 6,
+            max_episodes: 2,
+            seed: 1,
+            first_env: 0,
+            sim_threads: 1,
+            per_agent_policies: false,
+            distill: Some(DistillSettings {
+                teachers: teachers.clone(),
+                behaviour: Behaviour::Teacher,
+                temperature: 1.0,
+            }),
+        };
+        let mut sut = Collector::new(&settings, 1).unwrap();
+        let dims = sut.dims();
+        let bytes = ChunkLayout::of(&dims).unwrap().bytes;
+        let mut buffer = vec![0u64; bytes / 8 + 16];
+        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
+        let skip = all.as_ptr().align_offset(shm_schema::ALIGNMENT);
+        let chunk = {
+            let mut chunk = carve(&mut all[skip..skip + bytes], &dims).unwrap();
+            sut.fill(&mut chunk).unwrap();
+            (
+                chunk.obs.to_vec(),
+                chunk.active.to_vec(),
+                chunk.teacher_probs.to_vec(),
+            )
+        };
+        let (obs, active, labels) = chunk;
+        let (rows, w, a) = (3, dims.obs_width as usize, dims.actions as usize);
+        assert_eq!(&active[3 * rows..4 * rows], &[0, 1, 1]);
+        let two = &teachers[1];
+        let net =
+            ActorCritic::for_scenario(&WorldParams::new(two.config.clone()).unwrap(), false, 0)
+                .unwrap();
+        net.params.read_flat(&two.params).unwrap();
+        let x = net.batch(&obs[3 * rows * w..4 * rows * w], rows).unwrap();
+        let fresh = zero_state(rows, &net.device).unwrap();
+        let (logits, _) = net
+            .actor_sequence(&x, &fresh, &net.masks(&[false; 3]).unwrap(), 1)
+            .unwrap();
+        let expected: Vec<f32> = log_softmax(&logits)
+            .unwrap()
+            .exp()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let got = &labels[3 * rows * a..4 * rows * a];
+        for (g, e) in got.iter().zip(&expected) {
+            assert!((g - e).abs() < 1e-5, "{got:?} vs {expected:?}");
+        }
+    }
 
     #[test]
     fn carried_gru_states_do_not_chain_the_rollouts_graph() {

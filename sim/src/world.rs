@@ -552,6 +552,10 @@ impl World {
         if outcome == StepOutcome::Running {
             self.disconnect_scheduled();
             self.disconnect_at_random();
+            if self.ideal_changed {
+                // What the survivors' formation error is now, against their own preset.
+                self.update_formation_error();
+            }
         }
         Ok(outcome)
     }

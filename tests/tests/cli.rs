@@ -104,8 +104,9 @@ mod sim {
         for key in ["form", "navi", "avoid", "total"] {
             assert!(a["reward"][key].is_number());
         }
-        // The schedule disconnects agent 4 at step 144: the line of t = 145 carries the new ideal.
-        let after = steps.iter().find(|s| s["t"] == 145).unwrap();
+        // The schedule disconnects agent 4 at step 144: it leaves after acting at step 143, so
+        // the line of t = 144 (after 144 steps) carries the new ideal.
+        let after = steps.iter().find(|s| s["t"] == 144).unwrap();
         assert_eq!(after["ideal"].as_array().unwrap().len(), 4);
         assert_eq!(after["agents"][4]["active"], false);
 
@@ -392,7 +393,11 @@ mod eval {
             })
             .collect();
         assert_eq!(teams, vec![(4, 144.0), (3, 263.0)]);
-        assert!(summary["recovery_steps_mean"].as_f64().unwrap() > 0.0);
+        // The shipped student recovers (back under 0.05 and staying there) from 93 % of the
+        // disconnections over 100 episodes (docs/RESULTS.md); on these three, from all of them.
+        let rate = summary["recovered_within_60_rate"].as_f64().unwrap();
+        let steps = summary["recovery_steps_mean"].as_f64().unwrap();
+        assert!(rate >= 0.8 && steps < 60.0, "recovery: {rate} in {steps} steps, {summary}");
 
         let out = adaptation_eval(&model, 1)
             .arg("--config")

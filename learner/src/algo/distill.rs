@@ -164,7 +164,9 @@ impl DistillConfig {
 pub struct DistillUpdate {
     /// Mean KL(p_teacher ‖ p_student) over the iteration's minibatches, every teacher's.
     pub kl: f64,
-    /// The same per teacher, keyed by its team size.
+    /// The mean KL over the active samples each teacher labelled, keyed by its team size (a
+    /// chunk holds the labels of every teacher whose team was present: agents disconnect when
+    /// the student drives).
     pub kl_by_agents: BTreeMap<usize, f64>,
     /// Mean pre-clip gradient norm.
     pub grad_norm: f64,
@@ -190,6 +192,9 @@ struct Memory {
     teacher_probs: Tensor,
     masks: Tensor,
     active: Tensor,
+    /// Per sample, time-major: the agents present in its environment at its step, which is
+    /// the team size of the teacher that labelled it.
+    teams: Vec<f32>,
     h0: Tensor,
 }
 
@@ -198,6 +203,8 @@ struct Pass {
     kl: f64,
     grad_norm: f64,
     samples: usize,
+    /// (Σ KL, active samples) per labelling teacher's team size.
+    kl_by_team: BTreeMap<usize, (f64, usize)>,
 }
 
 impl Distiller {
@@ -220,18 +227,19 @@ impl Distiller {
     }
 
     /// One iteration's training: every teacher's buffer in turn, `epochs` passes each.
-    /// `teacher_agents[k]` is teacher k's team size; teacher k's chunks are those of the actors
-    /// whose id mod T is k.
+    /// Teacher k of `teachers` has the chunks of the actors whose id mod `teachers` is k as its
+    /// buffer.
     pub fn update(
         &mut self,
         views: &[ChunkView<'_>],
-        teacher_agents: &[usize],
+        teachers: usize,
         rng: &mut Pcg64Mcg,
         iteration: u64,
     ) -> Result<DistillUpdate, UpdateError> {
-        let count = teacher_agents.len();
+        let count = teachers;
         let mut figures = DistillUpdate::default();
         let (mut kl_sum, mut norm_sum, mut passes) = (0.0, 0.0, 0usize);
+        let mut by_team: BTreeMap<usize, (f64, usize)> = BTreeMap::new();
         // Rotate which teacher goes first, so no buffer is always the last word.
         for k in (0..count).map(|k| (k + iteration as usize) % count) {
             let own: Vec<&ChunkView<'_>> = views
@@ -242,21 +250,24 @@ impl Distiller {
                 continue;
             }
             let memory = self.memory(&own, iteration)?;
-            let (mut teacher_kl, mut teacher_passes) = (0.0, 0usize);
             for _ in 0..self.config.epochs {
                 for pass in self.epoch(&memory, rng, iteration)? {
-                    teacher_kl += pass.kl;
+                    kl_sum += pass.kl;
                     norm_sum += pass.grad_norm;
                     figures.samples += pass.samples;
-                    teacher_passes += 1;
+                    passes += 1;
+                    for (team, (sum, samples)) in pass.kl_by_team {
+                        let entry = by_team.entry(team).or_default();
+                        entry.0 += sum;
+                        entry.1 += samples;
+                    }
                 }
             }
-            kl_sum += teacher_kl;
-            passes += teacher_passes;
-            figures
-                .kl_by_agents
-                .insert(teacher_agents[k], teacher_kl / teacher_passes.max(1) as f64);
         }
+        figures.kl_by_agents = by_team
+            .into_iter()
+            .map(|(team, (sum, samples))| (team, sum / samples.max(1) as f64))
+            .collect();
         figures.kl = kl_sum / passes.max(1) as f64;
         figures.grad_norm = norm_sum / passes.max(1) as f64;
         Ok(figures)
@@ -303,6 +314,18 @@ impl Distiller {
             .iter()
             .map(|k| k.active[..steps * rows].iter().map(|&a| a as f32).collect())
             .collect();
+        let slots = d.slots as usize;
+        let teams: Vec<Vec<f32>> = active
+            .iter()
+            .map(|a| {
+                a.chunks_exact(slots)
+                    .flat_map(|env| {
+                        let present: f32 = env.iter().sum();
+                        std::iter::repeat_n(present, slots)
+                    })
+                    .collect()
+            })
+            .collect();
         let n = len * sequences;
         Ok(Memory {
             slots: d.slots as usize,
@@ -323,6 +346,7 @@ impl Distiller {
             )?,
             masks: Tensor::from_vec(layout.time_major(&borrowed(&masks), 1), (n, 1), &device)?,
             active: Tensor::from_vec(layout.time_major(&borrowed(&active), 1), (n, 1), &device)?,
+            teams: layout.time_major(&borrowed(&teams), 1),
             h0: Tensor::from_vec(h0, (sequences, HIDDEN), &device)?,
         })
     }
@@ -361,6 +385,10 @@ impl Distiller {
         let rows: Vec<u32> = (0..memory.steps as u32)
             .flat_map(|t| group.iter().map(move |&s| t * memory.sequences as u32 + s))
             .collect();
+        let teams: Vec<usize> = rows
+            .iter()
+            .map(|&r| memory.teams[r as usize] as usize)
+            .collect();
         let rows = Tensor::from_vec(rows, group.len() * memory.steps, device)?;
         let starts = Tensor::from_slice(group, group.len(), device)?;
         let pick = |t: &Tensor| t.index_select(&rows, 0);
@@ -373,8 +401,18 @@ impl Distiller {
             memory.steps,
         )?;
         let p = pick(&memory.teacher_probs)?;
-        let kl = kl_rows(&p, &log_softmax(&logits)?)?;
-        let loss = ((kl * &active)?.sum_all()? / count.max(1.0) as f64)?;
+        let kl = (kl_rows(&p, &log_softmax(&logits)?)? * &active)?;
+        let mut kl_by_team: BTreeMap<usize, (f64, usize)> = BTreeMap::new();
+        let per_sample = kl.flatten_all()?.to_vec1::<f32>()?;
+        let present = active.flatten_all()?.to_vec1::<f32>()?;
+        for ((&team, &value), &on) in teams.iter().zip(&per_sample).zip(&present) {
+            if on > 0.0 {
+                let entry = kl_by_team.entry(team).or_default();
+                entry.0 += value as f64;
+                entry.1 += 1;
+            }
+        }
+        let loss = (kl.sum_all()? / count.max(1.0) as f64)?;
         let value = loss.to_scalar::<f32>()? as f64;
         if !value.is_finite() {
             return Err(UpdateError::NotFinite {
@@ -398,6 +436,7 @@ impl Distiller {
             kl: value,
             grad_norm: norm,
             samples: count as usize,
+            kl_by_team,
         })
     }
 }

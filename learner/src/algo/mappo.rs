@@ -992,9 +992,53 @@ mod tests {
     }
 
     #[test]
-    fn an_update_trains_every_parameter_and_keeps_popart_outputs() {
+    fn an_update_trains_every_parameter() {
         for per_agent in [false, true] {
             every_parameter_trains(per_agent);
+        }
+    }
+
+    /// PopArt rescales the heads `value_heads` names; were they not every critic's last layer,
+    /// the un-normalized values would jump with the statistics.
+    #[test]
+    fn popart_keeps_every_critics_outputs_when_the_statistics_move() {
+        for per_agent in [false, true] {
+            let (mut mappo, _) = setup(20, per_agent);
+            let net = &mappo.net;
+            let rows = 2 * 3; // two environments of three slots
+            let width = net.shape.shared_width;
+            let shared: Vec<f32> = (0..rows * width)
+                .map(|i| ((i % 17) as f32 - 8.0) / 8.0)
+                .collect();
+            let values = |mappo: &Mappo| -> Vec<f32> {
+                let net = &mappo.net;
+                let h0 = actors::policy::zero_state(rows, &net.device).unwrap();
+                let masks = net.masks(&vec![false; rows]).unwrap();
+                let (v, _) = net
+                    .critic_sequence(&net.batch(&shared, rows).unwrap(), &h0, &masks, 1)
+                    .unwrap();
+                let (mean, std) = mappo.normalizer.stats();
+                v.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .map(|&x| x * std as f32 + mean as f32)
+                    .collect()
+            };
+            let before = values(&mappo);
+            let targets: Vec<f32> = (0..200).map(|i| 50.0 + (i % 10) as f32 * 20.0).collect();
+            let heads = Mappo::value_heads(&mappo.net.params);
+            assert_eq!(heads.len(), if per_agent { 3 } else { 1 });
+            mappo.normalizer.update(&targets, &heads).unwrap();
+            let (mean, std) = mappo.normalizer.stats();
+            assert!(
+                mean > 1.0 && std > 10.0,
+                "the statistics moved: ({mean}, {std})"
+            );
+            for (b, a) in before.iter().zip(values(&mappo)) {
+                assert!((b - a).abs() < 1e-3 * (1.0 + b.abs()), "{b} became {a}");
+            }
         }
     }
 

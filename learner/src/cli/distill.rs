@@ -47,9 +47,9 @@ pub struct DistillArgs {
     /// Actor processes per teacher.
     #[arg(long, default_value_t = 1)]
     pub actors_per_teacher: usize,
-    /// Environments per actor (default 16).
-    #[arg(long)]
-    pub envs_per_actor: Option<usize>,
+    /// Environments per actor: each teacher's buffer is its actors' environments.
+    #[arg(long, default_value_t = 16)]
+    pub envs_per_actor: usize,
     /// A checkpoint every this many iterations (and at the end).
     #[arg(long, default_value_t = DEFAULT_CHECKPOINT_EVERY)]
     pub checkpoint_every: u64,

@@ -41,10 +41,14 @@ pub struct TrainArgs {
     /// observation layout must be this scenario's.
     #[arg(long, conflicts_with = "resume")]
     pub init_from: Option<PathBuf>,
-    /// Actor processes (default: one per core).
+    /// Environments of one iteration, split over the actors (default 32, on any machine).
+    #[arg(long, conflicts_with_all = ["resume", "envs_per_actor"])]
+    pub envs: Option<usize>,
+    /// Actor processes (default: the most that share the environments evenly, at most one per
+    /// core).
     #[arg(long, conflicts_with = "resume")]
     pub actors: Option<usize>,
-    /// Environments per actor (default 16).
+    /// Environments per actor, instead of `--envs` (the iteration then has actors × this).
     #[arg(long, conflicts_with = "resume")]
     pub envs_per_actor: Option<usize>,
     /// Seed of the networks, environments and shuffling.
@@ -101,16 +105,22 @@ fn fresh_config(args: &TrainArgs) -> anyhow::Result<RunConfig> {
         Some(p) => TrainFile::from_file(p)?,
         None => TrainFile::default(),
     };
-    let mut rollout = file.rollout;
-    if let Some(a) = args.actors {
-        rollout.actors = a;
+    let mut table = file.rollout;
+    if let Some(envs) = args.envs {
+        table.envs = Some(envs);
+        table.envs_per_actor = None;
     }
-    if let Some(e) = args.envs_per_actor {
-        rollout.envs_per_actor = e;
+    if let Some(per_actor) = args.envs_per_actor {
+        table.envs_per_actor = Some(per_actor);
+        table.envs = None;
+    }
+    if let Some(a) = args.actors {
+        table.actors = Some(a);
     }
     if args.r#async {
-        rollout.mode = RolloutMode::Async;
+        table.mode = Some(RolloutMode::Async);
     }
+    let rollout = table.resolve()?;
     let curriculum = match (&args.curriculum, file.curriculum) {
         (Some(text), _) => CurriculumPlan::parse(text)?,
         (None, Some(plan)) => plan,

@@ -23,14 +23,22 @@ pub enum RolloutMode {
     Async,
 }
 
-/// The shape of one iteration's data.
+/// Environments of one iteration by default, on any machine: the batch — and with it PopArt's
+/// statistics, the curriculum's windows and every learning curve — must not change with the
+/// number of cores. 32 is the layout every result in docs/RESULTS.md was trained with on 2
+/// cores (2 actors × 16 environments).
+pub const DEFAULT_ENVS: usize = 32;
+
+/// The shape of one iteration's data. Read through [`RolloutTable`], so a file may name the
+/// total `envs` (the default) or `envs_per_actor`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(try_from = "RolloutTable")]
 pub struct RolloutConfig {
-    /// Actor processes. (default: one per core.)
+    /// Environments of one iteration, split evenly over the actors. (default 32,
+    /// [`DEFAULT_ENVS`].)
+    pub envs: usize,
+    /// Actor processes. (default: the most that share `envs` evenly, at most one per core.)
     pub actors: usize,
-    /// Environments per actor. (default 16.)
-    pub envs_per_actor: usize,
     /// Decision steps per rollout chunk. (default 100: GAE sees 100 steps before bootstrapping.)
     pub chunk_steps: usize,
     /// Chunks each actor contributes per iteration. (default 1.)
@@ -40,11 +48,68 @@ pub struct RolloutConfig {
     pub sim_threads: usize,
 }
 
+/// The `[rollout]` table as a file or the flags give it: every key optional. `envs` is the
+/// iteration's total; `envs_per_actor` (instead of `envs`) fixes each actor's share, so that
+/// the total is actors × envs_per_actor.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RolloutTable {
+    pub envs: Option<usize>,
+    pub actors: Option<usize>,
+    pub envs_per_actor: Option<usize>,
+    pub chunk_steps: Option<usize>,
+    pub chunks_per_actor: Option<usize>,
+    pub mode: Option<RolloutMode>,
+    pub sim_threads: Option<usize>,
+}
+
+impl RolloutTable {
+    /// The rollout layout: the given keys, the defaults for the others.
+    pub fn resolve(&self) -> Result<RolloutConfig, ConfigError> {
+        let defaults = RolloutConfig::default();
+        let (envs, actors) = match (self.envs, self.envs_per_actor) {
+            (Some(envs), Some(per_actor)) => {
+                return Err(ConfigError::out_of_range(
+                    "rollout.envs_per_actor",
+                    per_actor,
+                    format!("give rollout.envs ({envs}) or rollout.envs_per_actor, not both"),
+                ));
+            }
+            (None, Some(per_actor)) => {
+                let actors = self.actors.unwrap_or(defaults.actors);
+                (actors.saturating_mul(per_actor), actors)
+            }
+            (envs, None) => {
+                let envs = envs.unwrap_or(defaults.envs);
+                (envs, self.actors.unwrap_or_else(|| default_actors(envs)))
+            }
+        };
+        let config = RolloutConfig {
+            envs,
+            actors,
+            chunk_steps: self.chunk_steps.unwrap_or(defaults.chunk_steps),
+            chunks_per_actor: self.chunks_per_actor.unwrap_or(defaults.chunks_per_actor),
+            mode: self.mode.unwrap_or(defaults.mode),
+            sim_threads: self.sim_threads.unwrap_or(defaults.sim_threads),
+        };
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+impl TryFrom<RolloutTable> for RolloutConfig {
+    type Error = ConfigError;
+
+    fn try_from(table: RolloutTable) -> Result<Self, ConfigError> {
+        table.resolve()
+    }
+}
+
 impl Default for RolloutConfig {
     fn default() -> Self {
         RolloutConfig {
-            actors: cores(),
-            envs_per_actor: 16,
+            envs: DEFAULT_ENVS,
+            actors: default_actors(DEFAULT_ENVS),
             chunk_steps: 100,
             chunks_per_actor: 1,
             mode: RolloutMode::Sync,
@@ -53,22 +118,35 @@ impl Default for RolloutConfig {
     }
 }
 
-/// The cores the machine offers: the default number of actors (one per core) and the bound on
-/// the learner's default threads.
+/// The cores the machine offers: the bound on the default number of actors and on the
+/// learner's default threads.
 pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
+/// The most actors, at most one per core, that share `envs` environments evenly.
+pub fn default_actors(envs: usize) -> usize {
+    (1..=cores().min(envs))
+        .rev()
+        .find(|&actors| envs.is_multiple_of(actors))
+        .unwrap_or(1)
+}
+
 impl RolloutConfig {
+    /// Each actor's environments.
+    pub fn envs_per_actor(&self) -> usize {
+        self.envs / self.actors.max(1)
+    }
+
     /// Env steps of one iteration.
     pub fn env_steps_per_iteration(&self) -> u64 {
-        (self.actors * self.chunks_per_actor * self.envs_per_actor * self.chunk_steps) as u64
+        (self.chunks_per_actor * self.envs * self.chunk_steps) as u64
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         for (field, value) in [
+            ("envs", self.envs),
             ("actors", self.actors),
-            ("envs_per_actor", self.envs_per_actor),
             ("chunk_steps", self.chunk_steps),
             ("chunks_per_actor", self.chunks_per_actor),
             ("sim_threads", self.sim_threads),
@@ -80,6 +158,16 @@ impl RolloutConfig {
                     "must be ≥ 1",
                 ));
             }
+        }
+        if !self.envs.is_multiple_of(self.actors) {
+            return Err(ConfigError::out_of_range(
+                "rollout.actors",
+                self.actors,
+                format!(
+                    "must share rollout.envs = {} evenly (or set rollout.envs to a multiple of it)",
+                    self.envs
+                ),
+            ));
         }
         Ok(())
     }
@@ -123,7 +211,7 @@ pub enum RunConfigError {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainFile {
-    pub rollout: RolloutConfig,
+    pub rollout: RolloutTable,
     pub curriculum: Option<CurriculumPlan>,
     pub mappo: MappoConfig,
 }
@@ -175,10 +263,43 @@ mod tests {
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             let file = TrainFile::from_file(&path).unwrap_or_else(|e| panic!("{e:#}"));
-            file.rollout.validate().unwrap();
-            file.mappo.validate(file.rollout.chunk_steps).unwrap();
+            let rollout = file.rollout.resolve().unwrap();
+            file.mappo.validate(rollout.chunk_steps).unwrap();
             seen += 1;
         }
         assert!(seen >= 1, "configs/train holds the training files");
+    }
+
+    fn rollout(toml_text: &str) -> Result<RolloutConfig, String> {
+        toml::from_str::<RolloutConfig>(toml_text).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn the_iterations_environments_do_not_depend_on_the_actor_count() {
+        for actors in [1, 2, 4, 8] {
+            let r = rollout(&format!("actors = {actors}")).unwrap();
+            assert_eq!(r.envs, DEFAULT_ENVS);
+            assert_eq!(r.envs_per_actor() * actors, DEFAULT_ENVS);
+        }
+        assert_eq!(RolloutConfig::default().envs, DEFAULT_ENVS);
+        let err = rollout("actors = 3").unwrap_err();
+        assert!(
+            err.contains("rollout.actors = 3") && err.contains("32"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_per_actor_count_and_a_recorded_layout_read_back() {
+        // How every run directory and shipped model before `envs` recorded its layout.
+        let legacy = rollout("actors = 2\nenvs_per_actor = 16\nchunk_steps = 100").unwrap();
+        assert_eq!(
+            (legacy.envs, legacy.actors, legacy.envs_per_actor()),
+            (32, 2, 16)
+        );
+        let written = toml::to_string(&legacy).unwrap();
+        assert_eq!(rollout(&written).unwrap(), legacy);
+        let err = rollout("envs = 8\nenvs_per_actor = 4").unwrap_err();
+        assert!(err.contains("not both"), "{err}");
     }
 }

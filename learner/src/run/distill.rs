@@ -39,7 +39,7 @@ use crate::algo::distill::{DistillConfig, Distiller, converged};
 use crate::algo::mappo::MappoConfig;
 use crate::algo::popart::ValueNormalizer;
 use crate::run::checkpoint::{self, Checkpoint, TrainerState};
-use crate::run::config::{RolloutConfig, RolloutMode, RunConfig};
+use crate::run::config::{RolloutMode, RolloutTable, RunConfig};
 use crate::run::launch::{
     ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, chunk_dims, publish_network, run_id,
     set_network_threads, start_actors,
@@ -141,8 +141,8 @@ pub struct DistillSession {
     pub distill: DistillConfig,
     /// Actor processes per teacher.
     pub actors_per_teacher: usize,
-    /// Environments per actor (default: the rollout default).
-    pub envs_per_actor: Option<usize>,
+    /// Environments per actor (each teacher's buffer is its actors' environments).
+    pub envs_per_actor: usize,
     /// A checkpoint every this many iterations (and at the end).
     pub checkpoint_every: u64,
     /// Seed of the student, the environments and the minibatches.
@@ -224,14 +224,13 @@ pub fn distill(session: DistillSession) -> anyhow::Result<()> {
     collect.disconnection.min_agents = teachers.iter().map(|t| t.agents).min().unwrap_or(1);
     collect.validate()?;
 
-    let mut rollout = RolloutConfig {
-        actors: teachers.len() * session.actors_per_teacher,
-        mode: RolloutMode::Sync,
-        ..RolloutConfig::default()
-    };
-    if let Some(e) = session.envs_per_actor {
-        rollout.envs_per_actor = e;
+    let rollout = RolloutTable {
+        actors: Some(teachers.len() * session.actors_per_teacher),
+        envs_per_actor: Some(session.envs_per_actor),
+        mode: Some(RolloutMode::Sync),
+        ..RolloutTable::default()
     }
+    .resolve()?;
     let config = RunConfig {
         seed: session.seed,
         total_env_steps: u64::MAX,
@@ -296,7 +295,7 @@ impl Distillation {
         let launch = ActorLaunch {
             run_id: run_id(),
             config_toml: toml::to_string(&self.collect)?,
-            envs: r.envs_per_actor,
+            envs: r.envs_per_actor(),
             steps: r.chunk_steps,
             max_episodes: dims.max_episodes as usize,
             seed: self.config.seed,
@@ -363,9 +362,12 @@ impl Distillation {
                     .flat_map(|v| v.episodes[..v.header.episodes as usize].iter().copied())
                     .collect();
                 iteration += 1;
-                let update =
-                    self.distiller
-                        .update(&views, &teacher_agents, &mut self.rng, iteration)?;
+                let update = self.distiller.update(
+                    &views,
+                    teacher_agents.len(),
+                    &mut self.rng,
+                    iteration,
+                )?;
                 drop(views);
                 drop(batch);
                 env_steps += per_iteration;

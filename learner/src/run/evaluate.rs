@@ -20,11 +20,12 @@
 //! `--scenario adaptation` is the formation-adaptation experiment (paper §IV-C.3, Fig. 5a): 5
 //! agents, two of which disconnect (at steps 144 and 263 in `configs/mpe-5-adaptation.toml`, the
 //! built-in scenario; `--config` gives another schedule). After each disconnection the ideal
-//! formation is the survivors' preset, and the report counts the steps until E/G is back under
-//! [`CONVERGED`]: the first step from the disconnection on at which it is. An event the team
-//! does not recover from before the episode ends counts with the steps it had left (a lower
-//! bound) in the mean and the 95th percentile, and as not recovered within
-//! [`RECOVERY_WINDOW`] steps. Collisions from the first disconnection on are counted apart from
+//! formation is the survivors' preset, and the report counts the decision steps of the new team
+//! until E/G is back under [`CONVERGED`] and stays there for [`RECOVERY_HOLD`] steps (or until
+//! the next disconnection or the episode's end, if sooner): a team that only touches the bar
+//! on its way through has not recovered. An event the team does not recover from before the
+//! episode ends counts with the steps it had left (a lower bound) in the mean and the 95th
+//! percentile, and as not recovered within [`RECOVERY_WINDOW`] steps. Collisions from the first disconnection on are counted apart from
 //! those before it, so a collision the reorganization caused shows as one.
 
 use anyhow::{Context, bail};
@@ -49,6 +50,8 @@ use crate::run::scenario::{gif_timing, load_config};
 pub const CONVERGED: f64 = 0.05;
 /// Steps within which a team must be back under [`CONVERGED`] after a disconnection.
 pub const RECOVERY_WINDOW: usize = 60;
+/// Steps a recovered team's E/G stays under [`CONVERGED`].
+pub const RECOVERY_HOLD: usize = 10;
 /// The adaptation experiment's scenario (`--scenario adaptation`).
 const ADAPTATION_SCENARIO: &str = include_str!("../../../configs/mpe-5-adaptation.toml");
 
@@ -286,17 +289,24 @@ impl EpisodeRecord {
     /// Every disconnection of the episode and the recovery from it (module docs).
     fn recoveries(&self) -> Vec<Recovery> {
         let last = self.formation_error.len();
-        self.disconnections()
-            .map(|t| {
-                // Index t is the state after decision step t − 1, the step that began with
-                // the disconnection; k more indices are k + 1 decision steps of the new team.
-                let back = self.formation_error[t..]
-                    .iter()
-                    .position(|&e| e < CONVERGED);
+        let events: Vec<usize> = self.disconnections().collect();
+        events
+            .iter()
+            .enumerate()
+            .map(|(n, &t)| {
+                // Index t is the state after t decision steps, the first without the agent (it
+                // left after acting at step t − 1); k more indices are k steps of the new team.
+                let until = events.get(n + 1).copied().unwrap_or(last);
+                let errors = &self.formation_error[t..until];
+                let back = (0..errors.len()).find(|&k| {
+                    errors[k..(k + RECOVERY_HOLD).min(errors.len())]
+                        .iter()
+                        .all(|&e| e < CONVERGED)
+                });
                 Recovery {
-                    step: t - 1,
+                    step: t,
                     agents_after: self.present[t],
-                    steps: back.map_or(last - t, |k| k + 1),
+                    steps: back.map_or(last - t, |k| k),
                     recovered: back.is_some(),
                 }
             })
@@ -965,9 +975,10 @@ mod tests {
 
     #[test]
     fn recovery_counts_the_steps_of_the_smaller_team_until_e_over_g_is_under_the_bar() {
-        // Index t is after decision step t − 1: an agent leaves at the start of step 2 (index
-        // 3 has 3 agents); E/G is under 0.05 again at index 5, after 3 steps of the new team.
-        // The second event, at step 5, is never recovered: 2 steps were left.
+        // Index t is after t decision steps: an agent leaves after step 2 (index 3 has 3
+        // agents); E/G is under 0.05 again at index 5, after 2 steps of the new team, and stays
+        // there until the next event. The second event, at step 6, is never recovered: 2
+        // steps were left.
         let r = record(
             &[0.3, 0.02, 0.01, 0.2, 0.1, 0.04, 0.3, 0.4],
             &[4, 4, 4, 3, 3, 3, 2, 2],
@@ -977,21 +988,21 @@ mod tests {
             events,
             vec![
                 Recovery {
-                    step: 2,
+                    step: 3,
                     agents_after: 3,
-                    steps: 3,
+                    steps: 2,
                     recovered: true
                 },
                 Recovery {
-                    step: 5,
+                    step: 6,
                     agents_after: 2,
                     steps: 2,
                     recovered: false
                 },
             ]
         );
-        // Within 60 steps: the first only. Mean (3 + 2) / 2; nearest-rank p95 of {2, 3} is 3.
-        assert_eq!(recovery_figures(&events), (0.5, 2.5, 3.0));
+        // Within 60 steps: the first only. Mean (2 + 2) / 2; nearest-rank p95 of {2, 2} is 2.
+        assert_eq!(recovery_figures(&events), (0.5, 2.0, 2.0));
         let slow: Vec<Recovery> = (1..=100)
             .map(|k| Recovery {
                 step: 0,
@@ -1003,6 +1014,28 @@ mod tests {
         // 60 of 100 within the window; p95 by nearest rank is the 95th value.
         assert_eq!(recovery_figures(&slow), (0.6, 50.5, 95.0));
         assert!(record(&[0.1, 0.1], &[3, 3]).recoveries().is_empty());
+    }
+
+    #[test]
+    fn a_team_that_only_touches_the_bar_has_not_recovered() {
+        // Under the bar for one step at index 2, then out again; back for good from index 5.
+        let mut errors = vec![0.3, 0.3, 0.04, 0.3, 0.3];
+        errors.extend([0.01; 12]);
+        let mut present = vec![4];
+        present.extend([3; 16]);
+        let events = record(&errors, &present).recoveries();
+        assert_eq!(
+            events,
+            vec![Recovery {
+                step: 1,
+                agents_after: 3,
+                steps: 4,
+                recovered: true
+            }]
+        );
+        // Back under the bar only in the last steps, fewer than the hold: held to the end.
+        let late = record(&[0.3, 0.3, 0.3, 0.02, 0.02], &[4, 3, 3, 3, 3]).recoveries();
+        assert_eq!((late[0].steps, late[0].recovered), (2, true));
     }
 
     /// The best of each column is bold, whichever way is better; a column without values

@@ -127,7 +127,7 @@ impl ActorLaunch {
 /// Episode records a chunk can carry: two per environment (an episode lasts at least a step,
 /// and records beyond this wait for the next chunk, so none is lost).
 pub fn max_episodes(rollout: &RolloutConfig) -> usize {
-    2 * rollout.envs_per_actor
+    2 * rollout.envs_per_actor()
 }
 
 /// The dimensions of every chunk of a run whose actors collect for `net` in `rollout`'s layout
@@ -141,7 +141,7 @@ pub fn chunk_dims(
     let shape = net.shape;
     ChunkDims {
         steps: rollout.chunk_steps as u32,
-        envs: rollout.envs_per_actor as u32,
+        envs: rollout.envs_per_actor() as u32,
         slots: slots as u32,
         obs_width: shape.obs_width as u32,
         shared_width: shape.shared_width as u32,
@@ -208,5 +208,61 @@ pub fn set_network_threads(threads: usize) {
     unsafe {
         std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
         std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use actors::rollout::Collector;
+    use shm_schema::rollout_chunk::{ChunkLayout, carve};
+
+    fn launch(envs: usize) -> ActorLaunch {
+        let mut config = SimConfig::default();
+        config.scenario.level = 2;
+        ActorLaunch {
+            run_id: 1,
+            config_toml: toml::to_string(&config).unwrap(),
+            envs,
+            steps: 5,
+            max_episodes: 2 * envs,
+            seed: 17,
+            sim_threads: 1,
+            policy_seed: 3,
+            per_agent_policies: false,
+            chunks_per_version: None,
+            backpressure_timeout_s: 1.0,
+            teacher: Vec::new(),
+            student_drives: false,
+            teacher_temperature: 1.0,
+        }
+    }
+
+    /// The first observation of every environment of actor `actor`'s first chunk.
+    fn first_observations(launch: &ActorLaunch, actor: u32) -> Vec<f32> {
+        let mut collector = Collector::new(&launch.collector(actor).unwrap(), 3).unwrap();
+        let dims = collector.dims();
+        let bytes = ChunkLayout::of(&dims).unwrap().bytes;
+        let mut buffer = vec![0u64; bytes / 8 + 16];
+        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
+        let skip = all.as_ptr().align_offset(shm_schema::ALIGNMENT);
+        let mut chunk = carve(&mut all[skip..skip + bytes], &dims).unwrap();
+        collector.fill(&mut chunk).unwrap();
+        let rows = (dims.envs * dims.slots * dims.obs_width) as usize;
+        chunk.obs[..rows].to_vec()
+    }
+
+    #[test]
+    fn a_runs_environments_are_the_same_with_one_actor_or_two() {
+        let one = first_observations(&launch(4), 0);
+        let two = [0, 1]
+            .map(|actor| first_observations(&launch(2), actor))
+            .concat();
+        assert_eq!(one, two);
+        assert_ne!(
+            first_observations(&launch(2), 0),
+            first_observations(&launch(2), 1),
+            "the actors step different environments"
+        );
     }
 }

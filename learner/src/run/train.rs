@@ -214,7 +214,7 @@ impl Trainer {
         let launch = ActorLaunch {
             run_id: run_id(),
             config_toml: toml::to_string(&self.config.sim)?,
-            envs: r.envs_per_actor,
+            envs: r.envs_per_actor(),
             steps: r.chunk_steps,
             max_episodes: max_episodes(r),
             // A resumed run must not replay the episodes it already trained on.

@@ -15,7 +15,7 @@ use actors::policy::PolicyShape;
 use sim::WorldParams;
 
 use crate::algo::mappo::UpdateTiming;
-use crate::run::config::{RolloutConfig, RunConfig};
+use crate::run::config::{RolloutTable, RunConfig};
 use crate::run::metrics::{self, IterationMetrics};
 
 /// What is measured by `relform bench train`.
@@ -85,13 +85,12 @@ fn run_one(
     actors: usize,
     threads: usize,
 ) -> anyhow::Result<TrainBenchLine> {
-    let mut rollout = RolloutConfig {
-        actors,
-        ..RolloutConfig::default()
-    };
-    if let Some(envs) = args.envs_per_actor {
-        rollout.envs_per_actor = envs;
+    let rollout = RolloutTable {
+        actors: Some(actors),
+        envs_per_actor: args.envs_per_actor,
+        ..RolloutTable::default()
     }
+    .resolve()?;
     let per_iteration = rollout.env_steps_per_iteration();
     let mut command = Command::new(exe);
     command
@@ -99,7 +98,7 @@ fn run_one(
         .arg("--run-dir")
         .arg(run_dir)
         .args(["--actors", &actors.to_string()])
-        .args(["--envs-per-actor", &rollout.envs_per_actor.to_string()])
+        .args(["--envs", &rollout.envs.to_string()])
         .args(["--threads", &threads.to_string()])
         .args([
             "--total-env-steps",
