@@ -285,8 +285,9 @@ pub struct ScenarioConfig {
     /// Width (across the path) of the band between start and destination where obstacles are
     /// placed uniformly, m. (default: 16, our choice: twice the square's diagonal plus margin.)
     pub obstacle_band_width: f32,
-    /// No obstacle centre within this distance of the spawn square or of the destination, m.
-    /// (default: 2.0, our choice.)
+    /// No obstacle centre within this distance of the spawn square or of the destination, m;
+    /// the curriculum's density counts obstacles over the area that remains
+    /// ([`ScenarioConfig::obstacle_area`]). (default: 2.0, our choice.)
     pub obstacle_clearance: f32,
     /// Episode length in decision steps. (default: 500: 50 s of MPE time, enough for 40 m at
     /// 1 m/s.)
@@ -464,6 +465,31 @@ impl Default for CollisionMargins {
             agent_agent: 0.0,
             agent_obstacle: 0.0,
         }
+    }
+}
+
+impl ScenarioConfig {
+    /// The area where obstacle centres may stand on the way to a destination `distance` m
+    /// ahead, m²: the band [0, distance] × [−w/2, w/2] less the spawn square grown by the
+    /// clearance and less the disc of the clearance's radius around the destination (the part
+    /// of each inside the band). The two exclusions are apart whenever the destination is
+    /// farther than the spawn square plus twice the clearance (36 m against 6 m by default);
+    /// were they to overlap, the overlap would be subtracted twice.
+    pub fn obstacle_area(&self, distance: f32) -> f32 {
+        let half_width = 0.5 * self.obstacle_band_width;
+        let band = distance * 2.0 * half_width;
+        let spawn = self.spawn_half_extent + self.obstacle_clearance;
+        let near_spawn = spawn.min(distance) * 2.0 * spawn.min(half_width);
+        // The half disc behind the destination, cut to the band: ∫ √(r² − y²) dy over
+        // |y| ≤ a = min(r, w/2), which is a·√(r² − a²) + r²·asin(a / r).
+        let r = self.obstacle_clearance.min(distance);
+        let a = r.min(half_width);
+        let near_goal = if r > 0.0 {
+            a * (r * r - a * a).max(0.0).sqrt() + r * r * (a / r).asin()
+        } else {
+            0.0
+        };
+        (band - near_spawn - near_goal).max(0.0)
     }
 }
 
@@ -725,6 +751,18 @@ impl SimConfig {
         range_pair("scenario.obstacle_radius", s.obstacle_radius)?;
         positive("scenario.obstacle_band_width", s.obstacle_band_width)?;
         non_negative("scenario.obstacle_clearance", s.obstacle_clearance)?;
+        check(
+            s.obstacle_area(s.destination_distance[0]) > 0.0,
+            "scenario.obstacle_clearance",
+            s.obstacle_clearance,
+            format!(
+                "leaves no area for obstacles in the band of {} m × {} m between the spawn square (half-extent {} m) and a destination {} m away",
+                s.destination_distance[0],
+                s.obstacle_band_width,
+                s.spawn_half_extent,
+                s.destination_distance[0]
+            ),
+        )?;
         check(
             s.episode_length >= 1,
             "scenario.episode_length",

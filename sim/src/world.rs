@@ -279,13 +279,13 @@ impl World {
         let [d_lo, d_hi] = s.destination_distance;
         self.destination = [self.rng.random_range(d_lo..=d_hi), 0.0];
 
-        // Obstacles: uniform over the band between start and destination, rejected near both.
+        // Obstacles: uniform over the band between start and destination, rejected near both;
+        // as many as the density asks for over the area that is left.
         let density = cfg
             .density(self.level)
             .expect("level validated by new/set_level");
         let region = self.obstacle_region();
-        let area = (region[2] - region[0]) * (region[3] - region[1]);
-        let count = (density * area).round() as usize;
+        let count = (density * s.obstacle_area(self.destination[0])).round() as usize;
         let [r_lo, r_hi] = s.obstacle_radius;
         self.obstacle_scratch.clear();
         while self.obstacle_scratch.len() < count {

@@ -783,14 +783,39 @@ fn a_buffer_of_the_wrong_length_is_an_error_naming_it() {
 }
 
 #[test]
-fn obstacles_follow_the_curriculum_density_and_keep_clear_of_spawn_and_goal() {
+fn obstacles_follow_the_curriculum_density_over_the_area_clear_of_spawn_and_goal() {
     let config = SimConfig::default();
     let s = config.scenario.clone();
     let p = params(config.clone());
     for level in 0..5 {
         let world = World::new(Arc::clone(&p), level, 3).unwrap();
         let region = world.obstacle_region();
-        let area = (region[2] - region[0]) * (region[3] - region[1]);
+        // The allowed area by brute force: the band's points on a 5 cm grid that are neither
+        // near the spawn square nor near the destination.
+        let dest = world.destination();
+        let step = 0.05f32;
+        let (nx, ny) = (
+            ((region[2] - region[0]) / step) as usize,
+            ((region[3] - region[1]) / step) as usize,
+        );
+        let allowed = (0..nx)
+            .flat_map(|i| (0..ny).map(move |j| (i, j)))
+            .filter(|&(i, j)| {
+                let (x, y) = (
+                    region[0] + (i as f32 + 0.5) * step,
+                    region[1] + (j as f32 + 0.5) * step,
+                );
+                x.abs().max(y.abs()) >= s.spawn_half_extent + s.obstacle_clearance
+                    && (x - dest[0]).hypot(y - dest[1]) >= s.obstacle_clearance
+            })
+            .count() as f32
+            * step
+            * step;
+        let area = s.obstacle_area(dest[0]);
+        assert!(
+            (area - allowed).abs() < 0.005 * allowed,
+            "{area} vs {allowed} m²"
+        );
         let expected = (config.curriculum.densities[level] * area).round() as usize;
         assert_eq!(world.obstacles().len(), expected, "level {level}");
         for c in world.obstacles() {
@@ -876,6 +901,15 @@ mod config_errors {
         SimConfig::from_toml_str(toml, "test.toml")
             .unwrap_err()
             .to_string()
+    }
+
+    #[test]
+    fn a_clearance_that_leaves_no_room_for_obstacles_is_refused() {
+        let e = error_of("[scenario]\nobstacle_band_width = 4.0\nobstacle_clearance = 45.0\n");
+        assert!(
+            e.contains("scenario.obstacle_clearance") && e.contains("45") && e.contains("no area"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -397,7 +397,10 @@ mod eval {
         // disconnections over 100 episodes (docs/RESULTS.md); on these three, from all of them.
         let rate = summary["recovered_within_60_rate"].as_f64().unwrap();
         let steps = summary["recovery_steps_mean"].as_f64().unwrap();
-        assert!(rate >= 0.8 && steps < 60.0, "recovery: {rate} in {steps} steps, {summary}");
+        assert!(
+            rate >= 0.8 && steps < 60.0,
+            "recovery: {rate} in {steps} steps, {summary}"
+        );
 
         let out = adaptation_eval(&model, 1)
             .arg("--config")

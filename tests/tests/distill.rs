@@ -62,7 +62,8 @@ fn distilling_two_tiny_teachers_lowers_the_kl_and_the_student_runs_the_adaptatio
     let (two, three) = (teacher(&dir, 2, 3, "40k"), teacher(&dir, 3, 3, "40k"));
 
     // Teachers drive: 2 actors × 8 environments, a 100-step chunk each, 16 episodes an
-    // iteration; 30 iterations.
+    // iteration; 30 iterations after the first, whose episodes are the staggered warm-ups
+    // (cut short, not counted).
     let student = dir.join("student");
     stdout_of(&distill(
         &[&two, &three],
@@ -70,7 +71,8 @@ fn distilling_two_tiny_teachers_lowers_the_kl_and_the_student_runs_the_adaptatio
         &["--episodes", "480", "--convergence-tolerance", "0"],
     ));
     let lines = kls(&student);
-    assert_eq!(lines.len(), 30, "{lines:?}");
+    assert_eq!(lines.len(), 31, "{lines:?}");
+    assert_eq!(lines[0]["episodes"], 0, "the warm-ups are not counted");
     let kl = |l: &serde_json::Value| l["kl"].as_f64().unwrap();
     let first = kl(&lines[0]);
     let last = lines[lines.len() - 5..].iter().map(kl).sum::<f64>() / 5.0;
