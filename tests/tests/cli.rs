@@ -443,3 +443,60 @@ mod eval {
         std::fs::remove_dir_all(&dir).ok();
     }
 }
+
+/// Values that would panic, hang or write a useless run are refused by name, before anything is
+/// written.
+mod refusals {
+    use super::*;
+
+    /// The command's stderr, asserting that it failed without a panic.
+    fn refused(args: &[&str]) -> String {
+        let out = relform().args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+        err
+    }
+
+    #[test]
+    fn an_empty_fixed_schedule_is_refused_by_name() {
+        let dir = scratch("empty-schedule");
+        let file = dir.join("train.toml");
+        std::fs::write(&file, "[curriculum]\nfixed = []\n").unwrap();
+        let run = dir.join("run");
+        let err = refused(&[
+            "train",
+            "--train-config",
+            file.to_str().unwrap(),
+            "--run-dir",
+            run.to_str().unwrap(),
+        ]);
+        assert!(err.contains("curriculum.fixed"), "{err}");
+        assert!(!run.exists(), "nothing is written");
+    }
+
+    #[test]
+    fn a_budget_of_zero_or_beyond_any_run_is_refused() {
+        let dir = scratch("budgets");
+        let run = dir.join("run");
+        let run = run.to_str().unwrap();
+        let err = refused(&["train", "--total-env-steps", "0", "--run-dir", run]);
+        assert!(err.contains("total_env_steps = 0"), "{err}");
+        let err = refused(&["train", "--total-env-steps", "1e23", "--run-dir", run]);
+        assert!(err.contains("1e23") && err.contains("at most"), "{err}");
+        assert!(!dir.join("run").exists(), "nothing is written");
+    }
+
+    #[test]
+    fn an_evaluation_of_no_episodes_is_refused() {
+        let err = refused(&["eval", "--episodes", "0"]);
+        assert!(err.contains("--episodes 0"), "{err}");
+    }
+
+    #[test]
+    fn benchmarks_refuse_empty_measurements() {
+        assert!(refused(&["bench", "sim", "--seconds", "nan"]).contains("--seconds NaN"));
+        assert!(refused(&["bench", "transport", "--chunk-bytes", "0"]).contains("--chunk-bytes 0"));
+        assert!(refused(&["bench", "transport", "--actors", "0"]).contains("--actors 0"));
+    }
+}

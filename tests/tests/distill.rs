@@ -140,7 +140,11 @@ fn distilling_two_tiny_teachers_lowers_the_kl_and_the_student_runs_the_adaptatio
         ],
     ));
     let lines = kls(&sampled);
-    assert_eq!(lines.len(), 4, "three iterations after the staggered warm-ups'");
+    assert_eq!(
+        lines.len(),
+        4,
+        "three iterations after the staggered warm-ups'"
+    );
     assert!(lines.iter().all(|l| l["kl"].as_f64().unwrap().is_finite()));
 }
 

@@ -22,6 +22,9 @@ use crate::algo::error::ConfigError;
 
 /// The highest curriculum level.
 pub const MAX_LEVEL: usize = 4;
+/// The largest step count a budget or schedule may name: 10¹⁴ env steps, about a thousand years
+/// at this machine's ~4 000 env steps/s — beyond it a number is a typo, not a plan.
+pub const MAX_STEPS: u64 = 100_000_000_000_000;
 
 /// The adaptive rule's parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -173,7 +176,15 @@ pub fn parse_steps(text: &str) -> Result<u64, ConfigError> {
     if !(value >= 0.0 && value.is_finite()) {
         return Err(not_a_count());
     }
-    Ok((value * factor).round() as u64)
+    let steps = (value * factor).round();
+    if steps > MAX_STEPS as f64 {
+        return Err(ConfigError::out_of_range(
+            "step count",
+            text,
+            format!("must be at most {MAX_STEPS:e} (a thousand years of training here)"),
+        ));
+    }
+    Ok(steps as u64)
 }
 
 /// What the episodes that finished in one iteration at the current level did (means over them).
@@ -322,6 +333,13 @@ mod tests {
                 .to_string()
                 .contains("level = 7")
         );
+        assert!(
+            parse_steps("1e23")
+                .unwrap_err()
+                .to_string()
+                .contains("at most")
+        );
+        assert_eq!(parse_steps("2M").unwrap(), 2_000_000);
         assert!(
             CurriculumPlan::parse("1:lots")
                 .unwrap_err()

@@ -96,12 +96,7 @@ impl Default for MappoConfig {
             minibatches: 1,
             max_grad_norm: 10.0,
             data_chunk_length: 10,
-            adam: AdamConfig {
-                lr: 7e-4,
-                beta1: 0.9,
-                beta2: 0.98,
-                eps: 1e-3,
-            },
+            adam: AdamConfig::default(),
             value_normalization: ValueNormalization::PopArt,
             normalizer_beta: 0.99999,
             per_agent_policies: false,

@@ -10,14 +10,29 @@
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 
-/// Adam's settings.
+/// Adam's settings; every key optional in a file.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct AdamConfig {
+    /// Learning rate. (default 7e-4: the MAPPO reference.)
     pub lr: f64,
+    /// (default 0.9: the paper.)
     pub beta1: f64,
+    /// (default 0.98: the paper.)
     pub beta2: f64,
+    /// (default 1e-3: the paper.)
     pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig {
+            lr: 7e-4,
+            beta1: 0.9,
+            beta2: 0.98,
+            eps: 1e-3,
+        }
+    }
 }
 
 /// Adam over one set of variables.

@@ -62,6 +62,17 @@ pub struct TrainerState {
     pub config_toml: String,
 }
 
+/// What a run stopped by an error leaves in `run_dir`, for the error's last words: its last
+/// checkpoint, or that it wrote none.
+pub fn what_is_left(run_dir: &Path) -> String {
+    let file = resolve(run_dir);
+    if file.is_file() {
+        format!("the last checkpoint, {}, is intact", file.display())
+    } else {
+        format!("{} holds no checkpoint yet", run_dir.display())
+    }
+}
+
 /// The path of the checkpoint `path` names: a run directory or a file.
 pub fn resolve(path: &Path) -> PathBuf {
     if path.is_dir() {
@@ -200,6 +211,12 @@ impl Checkpoint {
                 .chunks_exact(4)
                 .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                 .collect();
+            if name.starts_with("params.") && !data.iter().all(|x| x.is_finite()) {
+                bail!(
+                    "{}: tensor `{name}` holds a value that is not finite (NaN or infinite): the run that wrote it diverged, and its policy cannot act",
+                    what()
+                );
+            }
             tensors.insert(name, (view.shape().to_vec(), data));
         }
         Ok(Checkpoint {
@@ -543,6 +560,23 @@ mod tests {
             )
         );
         assert_eq!(fresh.actor_adam.steps(), 0, "the optimizer starts fresh");
+    }
+
+    #[test]
+    fn a_checkpoint_with_a_non_finite_weight_is_refused_naming_the_tensor() {
+        let sim = sim::SimConfig::default();
+        let saved = mappo(&sim, 1);
+        let (name, var) = (&saved.net.params.names()[0], &saved.net.params.vars()[0]);
+        let poisoned = var.as_tensor().affine(0.0, f64::NAN).unwrap();
+        var.set(&poisoned).unwrap();
+        let dir = temp_dir("nan");
+        let state = state(&run_config(sim.clone()), &saved);
+        save(&dir.join(FILE_NAME), &saved.net, None, &state).unwrap();
+        let err = format!("{:#}", Checkpoint::load(&dir).err().expect("refused"));
+        assert!(
+            err.contains(&format!("params.{name}")) && err.contains("not finite"),
+            "{err}"
+        );
     }
 
     #[test]

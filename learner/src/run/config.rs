@@ -238,6 +238,9 @@ impl RunConfig {
         if self.checkpoint_every == 0 {
             return Err(ConfigError::out_of_range("checkpoint_every", 0, "must be ≥ 1").into());
         }
+        if self.total_env_steps == 0 {
+            return Err(ConfigError::out_of_range("total_env_steps", 0, "must be ≥ 1").into());
+        }
         Ok(())
     }
 
@@ -255,6 +258,7 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::algo::optim::AdamConfig;
 
     #[test]
     fn every_shipped_training_file_is_valid() {
@@ -287,6 +291,13 @@ mod tests {
             err.contains("rollout.actors = 3") && err.contains("32"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn an_adam_table_may_give_only_the_learning_rate() {
+        let file: TrainFile = toml::from_str("[mappo.adam]\nlr = 1e-3\n").unwrap();
+        assert_eq!(file.mappo.adam.lr, 1e-3);
+        assert_eq!(file.mappo.adam.beta1, AdamConfig::default().beta1);
     }
 
     #[test]

@@ -407,9 +407,9 @@ impl Distillation {
         let wall_s = started.elapsed().as_secs_f64();
         let why = outcome.with_context(|| {
             format!(
-                "distillation stopped at iteration {}; the last checkpoint in {} is intact",
+                "distillation stopped at iteration {}; {}",
                 iteration + 1,
-                run_dir.display()
+                checkpoint::what_is_left(&run_dir)
             )
         })?;
         self.checkpoint(iteration, env_steps, wall_s)?;

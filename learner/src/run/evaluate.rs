@@ -495,6 +495,9 @@ pub fn evaluate(args: &Evaluation) -> anyhow::Result<()> {
     if args.controllers.is_empty() {
         bail!("no controller to evaluate");
     }
+    if args.episodes == 0 {
+        bail!("--episodes 0: an evaluation needs at least one episode");
+    }
     let specs = args.controllers.clone();
     let checkpoints = load_checkpoints(&specs)?;
     let scenario = shared_scenario(

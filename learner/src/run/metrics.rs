@@ -2,7 +2,7 @@
 //! names documented in `docs/METRICS.md`.
 
 use serde::{Deserialize, Serialize};
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::path::Path;
 
 use shm_schema::rollout_chunk::EpisodeRecord;
@@ -103,23 +103,30 @@ impl MetricsWriter {
     /// shortened file replaces the old one atomically; a line that does not parse (the torn last
     /// line of a killed run) is dropped and counted in the log.
     pub fn open(path: &Path, keep_through: u64) -> anyhow::Result<Self> {
-        let (mut kept, mut torn) = (String::new(), 0);
-        if let Ok(f) = std::fs::File::open(path) {
-            for line in std::io::BufReader::new(f).lines().map_while(Result::ok) {
-                match serde_json::from_str::<IterationMetrics>(&line) {
+        let (mut kept, mut unreadable) = (Vec::new(), Vec::new());
+        if let Ok(bytes) = std::fs::read(path) {
+            for (k, line) in bytes.split(|&b| b == b'\n').enumerate() {
+                if line.iter().all(u8::is_ascii_whitespace) {
+                    continue;
+                }
+                match serde_json::from_slice::<IterationMetrics>(line) {
                     Ok(m) if m.iteration <= keep_through => {
-                        kept.push_str(&line);
-                        kept.push('\n');
+                        kept.extend_from_slice(line);
+                        kept.push(b'\n');
                     }
                     Ok(_) => {}
-                    Err(_) => torn += 1,
+                    Err(_) => unreadable.push(k + 1),
                 }
             }
         }
-        if torn > 0 {
-            tracing::warn!(lines = torn, path = %path.display(), "dropped unreadable metrics lines");
+        if !unreadable.is_empty() {
+            tracing::warn!(
+                lines = ?unreadable,
+                path = %path.display(),
+                "dropped unreadable metrics lines; every other line is kept"
+            );
         }
-        crate::run::checkpoint::write_atomically(path, kept.as_bytes())?;
+        crate::run::checkpoint::write_atomically(path, &kept)?;
         let file = std::fs::OpenOptions::new().append(true).open(path)?;
         Ok(MetricsWriter {
             file: std::io::BufWriter::new(file),
@@ -136,14 +143,82 @@ impl MetricsWriter {
 
 /// Every line of a metrics file, in order.
 pub fn read(path: &Path) -> anyhow::Result<Vec<IterationMetrics>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
-    text.lines()
+    json_lines(path)
+}
+
+/// Every record of a JSON-lines file, in order. The last line may be torn (a run killed while
+/// writing it): it is skipped with a warning. Any other line that does not parse is an error
+/// naming it.
+pub fn json_lines<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
+    let bytes =
+        std::fs::read(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+    let lines: Vec<(usize, &[u8])> = bytes
+        .split(|&b| b == b'\n')
         .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(k, l)| {
-            serde_json::from_str(l)
-                .map_err(|e| anyhow::anyhow!("{} line {}: {e}", path.display(), k + 1))
-        })
-        .collect()
+        .filter(|(_, l)| !l.iter().all(u8::is_ascii_whitespace))
+        .collect();
+    let mut records = Vec::with_capacity(lines.len());
+    for (n, &(k, line)) in lines.iter().enumerate() {
+        match serde_json::from_slice(line) {
+            Ok(record) => records.push(record),
+            Err(e) if n + 1 == lines.len() && !bytes.ends_with(b"\n") => {
+                tracing::warn!(line = k + 1, path = %path.display(), "skipped a torn last line: {e}");
+            }
+            Err(e) => anyhow::bail!("{} line {}: {e}", path.display(), k + 1),
+        }
+    }
+    Ok(records)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> std::path::PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("relform-metrics-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir.join("metrics.jsonl")
+    }
+
+    fn line(iteration: u64) -> Vec<u8> {
+        let m = IterationMetrics {
+            iteration,
+            ..IterationMetrics::default()
+        };
+        let mut bytes = serde_json::to_vec(&m).unwrap();
+        bytes.push(b'\n');
+        bytes
+    }
+
+    #[test]
+    fn a_bad_line_in_the_middle_loses_only_itself_on_resume() {
+        let path = scratch("resume");
+        let mut bytes: Vec<u8> = (1..=8).flat_map(line).collect();
+        bytes.extend_from_slice(b"\xff\xfe not json\n");
+        bytes.extend((9..=50).flat_map(line));
+        std::fs::write(&path, &bytes).unwrap();
+        drop(MetricsWriter::open(&path, 50).unwrap());
+        let kept = read(&path).unwrap();
+        assert_eq!(kept.len(), 50);
+        assert_eq!(kept.last().unwrap().iteration, 50);
+        // Past the checkpoint's iteration the lines go: the resumed run redoes them.
+        drop(MetricsWriter::open(&path, 30).unwrap());
+        assert_eq!(read(&path).unwrap().len(), 30);
+    }
+
+    #[test]
+    fn a_torn_last_line_is_skipped_and_a_bad_middle_line_named() {
+        let path = scratch("torn");
+        let mut bytes: Vec<u8> = (1..=3).flat_map(line).collect();
+        bytes.extend_from_slice(b"{\"iteration\": 4, \"env_st");
+        std::fs::write(&path, &bytes).unwrap();
+        assert_eq!(read(&path).unwrap().len(), 3);
+        bytes.extend_from_slice(b"\n");
+        bytes.extend(line(5));
+        std::fs::write(&path, &bytes).unwrap();
+        let err = read(&path).unwrap_err().to_string();
+        assert!(err.contains("line 4"), "{err}");
+    }
 }

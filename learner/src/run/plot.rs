@@ -19,6 +19,8 @@ use anyhow::{Context, Result, anyhow, bail};
 use plotters::prelude::*;
 use plotters::style::{FontStyle, register_font};
 
+use crate::run::metrics::json_lines;
+
 const FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
 const SIZE: (u32, u32) = (1000, 600);
 const COLORS: [RGBColor; 4] = [
@@ -322,16 +324,7 @@ struct Marks {
 }
 
 fn read_points(path: &Path) -> Result<Vec<Point>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read metrics file {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, line)| !line.trim().is_empty())
-        .map(|(i, line)| {
-            serde_json::from_str(line)
-                .with_context(|| format!("{}: line {}: bad metrics record", path.display(), i + 1))
-        })
-        .collect()
+    json_lines(path).with_context(|| format!("cannot read metrics file {}", path.display()))
 }
 
 /// Registers the embedded font as "sans-serif", the family plotters uses by default.
@@ -548,10 +541,22 @@ mod tests {
             line(0, 0, None, None),
             String::new(),
             "{not json".to_string(),
+            line(3200, 0, None, None),
         ];
         let message = format!("{:#}", plot_lines("bad", &lines).expect_err("bad line"));
         assert!(message.contains("line 3"), "{message}");
         assert!(message.contains("metrics.jsonl"), "{message}");
+    }
+
+    #[test]
+    fn a_torn_last_line_is_left_out_of_the_plots() {
+        let lines = [
+            line(0, 0, Some(0.5), Some(0.5)),
+            line(3200, 0, Some(0.4), Some(0.6)),
+            r#"{"iteration":3,"env_st"#.to_string(),
+        ];
+        let paths = plot_lines("torn", &lines).expect("plots without the torn line");
+        paths.iter().for_each(|path| assert_png(path));
     }
 
     #[test]

@@ -75,6 +75,7 @@ pub fn train(session: TrainSession) -> anyhow::Result<()> {
             let mut config = ckpt.config.clone();
             if let Some(total) = total_env_steps {
                 config.total_env_steps = total;
+                config.validate()?;
             }
             // A run directory, or the checkpoint file inside one.
             let run_dir = if from.is_file() {
@@ -389,9 +390,9 @@ impl Trainer {
             }
             // The last good checkpoint stays as it is; the actors are stopped by the drop.
             Err(e) => Err(e.context(format!(
-                "training stopped at iteration {}; the last checkpoint in {} is intact",
+                "training stopped at iteration {}; {}",
                 self.iteration + 1,
-                self.run_dir.display()
+                checkpoint::what_is_left(&self.run_dir)
             ))),
         }
     }

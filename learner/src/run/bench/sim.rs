@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use sim::{StepBuffers, VecEnv, WorldParams};
 
-use crate::run::bench::WINDOWS;
+use crate::run::bench::{WINDOWS, check_seconds};
 use crate::run::scenario::load_config;
 
 /// What is measured by `relform bench sim`.
@@ -47,6 +47,7 @@ struct SimBenchLine {
 const ACTION_ROWS: usize = 64;
 
 pub fn sim(args: &SimBench) -> anyhow::Result<()> {
+    check_seconds(args.seconds)?;
     let mut config = load_config(args.config.as_deref(), Some(args.level))?;
     config.agents = args.agents;
     config.lidar.rays = args.rays;

@@ -21,6 +21,8 @@ use std::time::{Duration, Instant};
 use actors::rollout::{Collector, CollectorSettings};
 use shm_schema::rollout_chunk::{ChunkHeader, ChunkLayout, carve};
 
+use crate::run::bench::check_seconds;
+
 /// What is measured by `relform bench transport`.
 #[derive(Debug, Clone)]
 pub struct TransportBench {
@@ -86,6 +88,19 @@ const BENCH_BUFFER: usize = 4;
 
 pub fn transport(args: &TransportBench) -> anyhow::Result<()> {
     set_log_level_from_env_or(LogLevel::Error);
+    check_seconds(args.seconds)?;
+    for (flag, values) in [
+        ("--chunk-bytes", &args.chunk_bytes),
+        ("--actors", &args.actors),
+    ] {
+        if let Some(zero) = values.iter().find(|&&v| v == 0) {
+            anyhow::bail!("{flag} {zero}: every value must be at least 1");
+        }
+    }
+    anyhow::ensure!(
+        args.rollout_envs >= 1,
+        "--rollout-envs 0: the rollout measurement needs at least one environment"
+    );
     if args.rollout_only {
         println!("{}", serde_json::to_string(&rollout(args)?)?);
         return Ok(());
