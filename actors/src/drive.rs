@@ -27,7 +27,7 @@
 //! stderr naming the field; the runtime keeps reading.
 
 use serde::{Deserialize, Serialize};
-use std::io::{BufRead, Write};
+use std::io::{BufRead, Read, Write};
 use std::net::UdpSocket;
 
 use sim::config::NeighbourOrder;
@@ -38,12 +38,46 @@ use sim::{ObsLayout, SimConfig, World};
 use crate::policy::ActorCritic;
 use crate::policy_controller::RecurrentPolicy;
 
-/// A range and bearing, m and rad.
+/// A range and bearing, m and rad; in a message always an object `{"range": …, "bearing": …}`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, from = "RangeBearingObject")]
 pub struct RangeBearing {
     pub range: f32,
     pub bearing: f32,
+}
+
+/// How a message writes a [`RangeBearing`]. serde's derived struct reader also takes an array
+/// `[range, bearing]`, which a message must not mean (an array is the `neighbours` list): this
+/// reads maps only.
+struct RangeBearingObject(RangeBearing);
+
+impl<'de> Deserialize<'de> for RangeBearingObject {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Fields {
+            range: f32,
+            bearing: f32,
+        }
+        struct MapOnly;
+        impl<'de> serde::de::Visitor<'de> for MapOnly {
+            type Value = Fields;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str(r#"an object {"range": …, "bearing": …}"#)
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<Fields, A::Error> {
+                Fields::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+            }
+        }
+        let Fields { range, bearing } = deserializer.deserialize_map(MapOnly)?;
+        Ok(RangeBearingObject(RangeBearing { range, bearing }))
+    }
+}
+
+impl From<RangeBearingObject> for RangeBearing {
+    fn from(object: RangeBearingObject) -> Self {
+        object.0
+    }
 }
 
 /// One observation message (module docs).
@@ -187,16 +221,18 @@ impl VehicleRuntime {
 
     /// The answer to one message line; `Err` carries the stop command and the error.
     pub fn handle_line(&mut self, line: &str) -> Result<Command, Command> {
-        let parsed =
-            serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(line))
-                .map_err(|e| {
-                    let path = e.path().to_string();
-                    if path == "." {
-                        e.into_inner().to_string()
-                    } else {
-                        format!("field `{path}`: {}", e.into_inner())
-                    }
-                });
+        let mut json = serde_json::Deserializer::from_str(line);
+        let parsed = serde_path_to_error::deserialize(&mut json)
+            .map_err(|e| {
+                let path = e.path().to_string();
+                if path == "." {
+                    e.into_inner().to_string()
+                } else {
+                    format!("field `{path}`: {}", e.into_inner())
+                }
+            })
+            // One message is one object: anything after it is an error, not ignored.
+            .and_then(|m: Message| json.end().map(|()| m).map_err(|e| e.to_string()));
         let result = parsed.and_then(|m: Message| self.handle(&m));
         result.map_err(|error| self.stop_command(error))
     }
@@ -209,6 +245,17 @@ impl VehicleRuntime {
             self.policy.begin_episode();
             self.last_decision = None;
             self.held = None;
+        }
+        if let (Some(last), Some(now)) = (self.last_decision, message.time)
+            && now < last - 1e-9
+        {
+            // The vehicle's clock went back: a held command would be held for as long as it
+            // takes the clock to catch up. Stop; the next message decides afresh.
+            self.last_decision = None;
+            self.held = None;
+            return Err(format!(
+                "field `time`: {now} s is before the last decision's {last} s (the clock went back); the vehicle stops and the next message decides afresh"
+            ));
         }
         if let (Some(held), Some(last), Some(now)) = (&self.held, self.last_decision, message.time)
             && now < last + self.period_s - 1e-9
@@ -346,16 +393,38 @@ impl VehicleRuntime {
 /// until `input` ends.
 pub fn run_lines(
     runtime: &mut VehicleRuntime,
-    input: impl BufRead,
+    mut input: impl BufRead,
     mut output: impl Write,
     mut errors: impl Write,
 ) -> std::io::Result<()> {
-    for line in input.lines() {
-        let line = line?;
-        if line.trim().is_empty() {
+    let mut line = Vec::with_capacity(4096);
+    loop {
+        line.clear();
+        // At most MAX_MESSAGE_BYTES + 1 bytes of a line are kept: a line without an end does
+        // not grow the runtime's memory, and the rest of it is read past.
+        let read = input
+            .by_ref()
+            .take(MAX_MESSAGE_BYTES as u64 + 1)
+            .read_until(b'\n', &mut line)?;
+        if read == 0 {
+            return Ok(());
+        }
+        let too_long = line.len() > MAX_MESSAGE_BYTES && !line.ends_with(b"\n");
+        if too_long {
+            skip_line(&mut input)?;
+        }
+        let text = std::str::from_utf8(&line);
+        if !too_long && text.is_ok_and(|t| t.trim().is_empty()) {
             continue;
         }
-        let command = runtime.handle_line(&line).unwrap_or_else(|stop| {
+        let answer =
+            match text {
+                _ if too_long => Err(runtime
+                    .stop_command(format!("the line is longer than {MAX_MESSAGE_BYTES} bytes"))),
+                Ok(text) => runtime.handle_line(text.trim()),
+                Err(e) => Err(runtime.stop_command(format!("the line is not UTF-8: {e}"))),
+            };
+        let command = answer.unwrap_or_else(|stop| {
             let why = stop.error.as_deref().unwrap_or_default();
             // A vehicle whose stderr is gone still gets its stop command.
             let _ = writeln!(errors, "error: {why}");
@@ -364,7 +433,30 @@ pub fn run_lines(
         writeln!(output, "{}", serde_json::to_string(&command)?)?;
         output.flush()?;
     }
-    Ok(())
+}
+
+/// The longest message line or datagram the runtime reads, bytes: a message for 50 neighbours
+/// and a 360-ray scan is a few kilobytes.
+pub const MAX_MESSAGE_BYTES: usize = 65_536;
+
+/// Reads past the rest of the current line.
+fn skip_line(input: &mut impl BufRead) -> std::io::Result<()> {
+    loop {
+        let buffer = input.fill_buf()?;
+        if buffer.is_empty() {
+            return Ok(());
+        }
+        match buffer.iter().position(|&b| b == b'\n') {
+            Some(end) => {
+                input.consume(end + 1);
+                return Ok(());
+            }
+            None => {
+                let n = buffer.len();
+                input.consume(n);
+            }
+        }
+    }
 }
 
 /// Answers every datagram arriving on `socket` with one command datagram to its sender, errors
@@ -374,7 +466,7 @@ pub fn run_udp(
     socket: &UdpSocket,
     mut errors: impl Write,
 ) -> std::io::Result<()> {
-    let mut buffer = vec![0u8; 65_536];
+    let mut buffer = vec![0u8; MAX_MESSAGE_BYTES];
     loop {
         let (n, from) = socket.recv_from(&mut buffer)?;
         let command = match std::str::from_utf8(&buffer[..n]) {
@@ -398,6 +490,78 @@ mod tests {
     use super::*;
     use sim::controller::ObservationBuffers;
     use std::sync::Arc;
+
+    /// A message for the default 4-agent scenario at `time` seconds.
+    fn message(time: f64, neighbours: &str) -> String {
+        format!(
+            r#"{{"time": {time}, "neighbours": {neighbours}, "destination": {{"range": 40.0, "bearing": 0.1}}}}"#
+        )
+    }
+
+    /// What `run_lines` answers to `input`: (commands on stdout, lines on stderr).
+    fn answers(input: &[u8]) -> (Vec<Command>, Vec<String>) {
+        let config = SimConfig::default();
+        let params = sim::WorldParams::new(config.clone()).unwrap();
+        let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
+        let mut runtime = VehicleRuntime::new(net, &config, 1, None, Some(1)).unwrap();
+        let (mut out, mut err) = (Vec::new(), Vec::new());
+        run_lines(&mut runtime, input, &mut out, &mut err).unwrap();
+        let commands = String::from_utf8(out)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let errors = String::from_utf8(err)
+            .unwrap()
+            .lines()
+            .map(String::from)
+            .collect();
+        (commands, errors)
+    }
+
+    #[test]
+    fn bad_bytes_an_endless_line_and_trailing_junk_stop_the_car_and_reading_goes_on() {
+        let good = message(0.0, "[null, null, null]");
+        let mut input = Vec::new();
+        input.extend_from_slice(b"\xff\xfe\xfd\n");
+        input.extend(std::iter::repeat_n(b'x', 3 * MAX_MESSAGE_BYTES));
+        input.push(b'\n');
+        input.extend_from_slice(format!("{good} trailing\n").as_bytes());
+        input.extend_from_slice(message(0.0, r#"[[4.0, 1.0], null, null]"#).as_bytes());
+        input.push(b'\n');
+        input.extend_from_slice(good.as_bytes());
+        input.push(b'\n');
+        let (commands, errors) = answers(&input);
+        assert_eq!(commands.len(), 5, "one answer a line: {errors:?}");
+        assert!(
+            commands[..4]
+                .iter()
+                .all(|c| c.error.is_some() && c.v == 0.0)
+        );
+        assert!(commands[4].error.is_none() && commands[4].decided);
+        assert!(errors[0].contains("not UTF-8"), "{errors:?}");
+        assert!(errors[1].contains("longer than 65536 bytes"), "{errors:?}");
+        assert!(errors[2].contains("trailing"), "{errors:?}");
+        assert!(errors[3].contains("neighbours[0]"), "{errors:?}");
+    }
+
+    #[test]
+    fn a_clock_that_goes_back_stops_the_car_instead_of_holding_an_old_command() {
+        let lines = [
+            message(100.0, "[null, null, null]"),
+            message(5.0, "[null, null, null]"),
+            message(5.5, "[null, null, null]"),
+        ]
+        .join("\n");
+        let (commands, errors) = answers(lines.as_bytes());
+        assert!(commands[0].decided);
+        assert!(commands[1].error.is_some(), "{commands:?}");
+        assert!(errors[0].contains("clock went back"), "{errors:?}");
+        assert!(
+            commands[2].decided,
+            "the next message decides afresh: {commands:?}"
+        );
+    }
 
     /// The runtime rebuilds the simulator's observation row from a message, with the lidar as
     /// its shortest return or as the whole scan, for every agent over steps of an episode among

@@ -93,6 +93,9 @@ fn a_bad_message_stops_the_car_names_the_field_and_the_runtime_reads_on() {
     ] {
         writeln!(input, "{line}").unwrap();
     }
+    // Bytes that are not UTF-8 stop the car too, and the runtime reads on.
+    input.write_all(b"\xff\xfe\n").unwrap();
+    writeln!(input, "{}", message("[null, null, null]")).unwrap();
     drop(input);
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success());
@@ -100,12 +103,12 @@ fn a_bad_message_stops_the_car_names_the_field_and_the_runtime_reads_on() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert_eq!(commands.len(), 5, "one command per message");
-    for k in [0, 4] {
+    assert_eq!(commands.len(), 7, "one command per message");
+    for k in [0, 4, 6] {
         assert_eq!(commands[k]["decided"], true, "{}", commands[k]);
         assert!(commands[k]["error"].is_null());
     }
-    for k in [1, 2, 3] {
+    for k in [1, 2, 3, 5] {
         // The stop row of the MPE action table.
         assert_eq!(commands[k]["action"], 0, "{}", commands[k]);
         assert_eq!(
@@ -116,6 +119,7 @@ fn a_bad_message_stops_the_car_names_the_field_and_the_runtime_reads_on() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("field `neighbours`: 2 entries"), "{err}");
     assert!(err.contains("field `neighbours[0].range`: -1"), "{err}");
+    assert!(err.contains("not UTF-8"), "{err}");
     assert!(err.matches("error:").count() >= 3, "{err}");
 }
 
