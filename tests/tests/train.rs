@@ -202,6 +202,30 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
     wait_for("iteration 7", Duration::from_secs(240), || {
         metrics(&run).len() >= 7
     });
+    // A second learner on the same run directory, resuming it or starting afresh, is refused
+    // naming the one that holds it, and changes nothing.
+    let lines_before = std::fs::read(run.join("metrics.jsonl")).unwrap();
+    for second in [
+        relform()
+            .args(["train", "--no-progress", "--resume"])
+            .arg(&run)
+            .output()
+            .unwrap(),
+        relform()
+            .args(["train", "--no-progress", "--run-dir"])
+            .arg(&run)
+            .output()
+            .unwrap(),
+    ] {
+        let err = String::from_utf8_lossy(&second.stderr);
+        assert!(!second.status.success());
+        assert!(err.contains(&format!("pid {pid}")), "{err}");
+    }
+    let lines_after = std::fs::read(run.join("metrics.jsonl")).unwrap();
+    assert!(
+        lines_after.starts_with(&lines_before),
+        "the running learner's metrics are whole"
+    );
     let actors = children(pid);
     assert_eq!(actors.len(), 1, "one actor process");
     learner.kill().unwrap(); // SIGKILL
@@ -318,6 +342,35 @@ fn bad_training_input_is_refused_by_name() {
     assert!(
         !out.status.success() && err.contains("reading checkpoint"),
         "{err}"
+    );
+
+    // A policy export cannot be resumed, and refusing it writes nothing beside it.
+    let models = dir.join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let export = models.join("policy.safetensors");
+    std::fs::copy(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mpe-4-square.safetensors"),
+        &export,
+    )
+    .unwrap();
+    let out = relform()
+        .args(["train", "--resume"])
+        .arg(&export)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("policy export"),
+        "{err}"
+    );
+    let left: Vec<_> = std::fs::read_dir(&models)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        left,
+        ["policy.safetensors"],
+        "nothing written beside the export"
     );
 
     // The shipped 4-agent model cannot drive the 3-agent scenario: the tensor is named.

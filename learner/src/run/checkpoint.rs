@@ -148,13 +148,21 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let name = path.file_name().context("a checkpoint path names a file")?;
     let temp = dir.join(format!(".{}.partial", name.to_string_lossy()));
-    let mut file =
-        std::fs::File::create(&temp).with_context(|| format!("creating {}", temp.display()))?;
-    file.write_all(bytes)?;
-    file.sync_all()?;
-    drop(file);
-    std::fs::rename(&temp, path)
-        .with_context(|| format!("renaming {} to {}", temp.display(), path.display()))?;
+    let written = (|| -> anyhow::Result<()> {
+        let mut file =
+            std::fs::File::create(&temp).with_context(|| format!("creating {}", temp.display()))?;
+        file.write_all(bytes)
+            .with_context(|| format!("writing {}", temp.display()))?;
+        file.sync_all()?;
+        drop(file);
+        std::fs::rename(&temp, path)
+            .with_context(|| format!("renaming {} to {}", temp.display(), path.display()))
+    })();
+    if written.is_err() {
+        // A full disk leaves the old file as it was, and no half-written one beside it.
+        let _ = std::fs::remove_file(&temp);
+    }
+    written?;
     std::fs::File::open(dir)?.sync_all()?;
     Ok(())
 }
@@ -273,6 +281,18 @@ impl Checkpoint {
         Ok(Tensor::from_slice(data, dims, &candle_core::Device::Cpu)?)
     }
 
+    /// Refuses a checkpoint training cannot go on from: a policy export, without optimizer
+    /// state.
+    pub fn ensure_resumable(&self) -> anyhow::Result<()> {
+        if !self.tensors.keys().any(|k| k.starts_with("adam.")) {
+            bail!(
+                "{} is a policy export without optimizer state: it can be evaluated and rendered; training resumes from a run's checkpoint",
+                self.path.display()
+            );
+        }
+        Ok(())
+    }
+
     /// Starts a fresh run's `mappo` from this checkpoint (`--init-from`, fine-tuning): its
     /// parameters, and its value normalizer's statistics when both normalize the same way — the
     /// critic's head predicts values in the normalizer's units, so a critic without its (μ, σ)
@@ -294,12 +314,7 @@ impl Checkpoint {
 
     /// Restores networks, optimizers and normalizer into `mappo`.
     pub fn restore(&self, mappo: &mut Mappo) -> anyhow::Result<()> {
-        if !self.tensors.keys().any(|k| k.starts_with("adam.")) {
-            bail!(
-                "{} is a policy export without optimizer state: it can be evaluated and rendered; training resumes from a run's checkpoint",
-                self.path.display()
-            );
-        }
+        self.ensure_resumable()?;
         self.load_params(&mappo.net.params)?;
         let names: Vec<String> = mappo.net.params.names().to_vec();
         let dims: Vec<Vec<usize>> = mappo

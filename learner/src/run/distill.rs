@@ -44,6 +44,7 @@ use crate::run::launch::{
     ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, chunk_dims, publish_network, run_id,
     set_network_threads, start_actors,
 };
+use crate::run::lock::RunDirLock;
 use crate::run::metrics::EpisodeMetrics;
 use crate::run::scenario::load_config;
 use crate::run::transport::Transport;
@@ -157,12 +158,6 @@ pub struct DistillSession {
 /// converged or Ctrl-C.
 pub fn distill(session: DistillSession) -> anyhow::Result<()> {
     let run_dir = &session.run_dir;
-    if checkpoint::resolve(run_dir).is_file() {
-        bail!(
-            "{} already holds a distillation run (its checkpoint exists): pick another --run-dir",
-            run_dir.display()
-        );
-    }
     let checkpoints: Vec<Checkpoint> = session
         .teachers
         .iter()
@@ -248,9 +243,15 @@ pub fn distill(session: DistillSession) -> anyhow::Result<()> {
     };
     config.validate()?;
     set_network_threads(session.threads.unwrap_or(2));
-    std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    std::fs::write(run_dir.join("config.toml"), config.to_toml()?)?;
-    Distillation::new(config, collect, teachers, session)?.run()
+    let lock = RunDirLock::acquire(run_dir)?;
+    if checkpoint::resolve(run_dir).is_file() {
+        bail!(
+            "{} already holds a distillation run (its checkpoint exists): pick another --run-dir",
+            run_dir.display()
+        );
+    }
+    checkpoint::write_atomically(&run_dir.join("config.toml"), config.to_toml()?.as_bytes())?;
+    Distillation::new(config, collect, teachers, session)?.run(lock)
 }
 
 /// A distillation run in progress.
@@ -320,7 +321,8 @@ impl Distillation {
         )
     }
 
-    fn run(mut self) -> anyhow::Result<()> {
+    /// Runs the loop; `_lock` holds the run directory until it returns.
+    fn run(mut self, _lock: RunDirLock) -> anyhow::Result<()> {
         let mut transport = self.start_transport()?;
         transport.publish_control(self.config.sim.scenario.level as u32, Mode::Train, false)?;
         self.publish(&mut transport, 0)?;

@@ -33,6 +33,7 @@ use crate::run::launch::{
     ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, chunk_dims, max_episodes, publish_network,
     run_id, set_network_threads, start_actors,
 };
+use crate::run::lock::RunDirLock;
 use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
 use crate::run::transport::Transport;
 
@@ -72,6 +73,7 @@ pub fn train(session: TrainSession) -> anyhow::Result<()> {
             total_env_steps,
         } => {
             let ckpt = Checkpoint::load(&from)?;
+            ckpt.ensure_resumable()?;
             let mut config = ckpt.config.clone();
             if let Some(total) = total_env_steps {
                 config.total_env_steps = total;
@@ -86,13 +88,6 @@ pub fn train(session: TrainSession) -> anyhow::Result<()> {
             (config, Some(ckpt), None, run_dir)
         }
         TrainStart::Fresh { config, run_dir } => {
-            if checkpoint::resolve(&run_dir).is_file() {
-                bail!(
-                    "{} already holds a run (its checkpoint exists): continue it with `relform train --resume {}`, or pick another --run-dir",
-                    run_dir.display(),
-                    run_dir.display()
-                );
-            }
             config.validate()?;
             let init = config
                 .init_from
@@ -106,9 +101,21 @@ pub fn train(session: TrainSession) -> anyhow::Result<()> {
         RolloutMode::Sync => cores().min(2),
         RolloutMode::Async => 1,
     }));
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    std::fs::write(run_dir.join("config.toml"), config.to_toml()?)?;
-    Trainer::new(config, resumed, init, run_dir, session.show_progress)?.train()
+    // Every check passes before anything is written, and under the directory's lock.
+    let lock = RunDirLock::acquire(&run_dir)?;
+    if resumed.is_none() && checkpoint::resolve(&run_dir).is_file() {
+        bail!(
+            "{} already holds a run (its checkpoint exists): continue it with `relform train --resume {}`, or pick another --run-dir",
+            run_dir.display(),
+            run_dir.display()
+        );
+    }
+    let trainer = Trainer::new(config, resumed, init, run_dir, session.show_progress)?;
+    checkpoint::write_atomically(
+        &trainer.run_dir.join("config.toml"),
+        trainer.config.to_toml()?.as_bytes(),
+    )?;
+    trainer.train(lock)
 }
 
 /// A training run in progress.
@@ -152,6 +159,18 @@ impl Trainer {
                 )
             })?;
         }
+        if let Some(ckpt) = &resumed {
+            ckpt.restore(&mut mappo)?;
+            let s = &ckpt.state;
+            let levels = config.sim.curriculum.densities.len();
+            if s.curriculum.level >= levels || s.curriculum.steps_per_level.len() != MAX_LEVEL + 1 {
+                bail!(
+                    "checkpoint {}: its curriculum state (level {}) does not fit the run's {levels} levels",
+                    ckpt.path.display(),
+                    s.curriculum.level
+                );
+            }
+        }
         let mut trainer = Trainer {
             curriculum: Curriculum::new(config.curriculum.clone(), config.sim.scenario.level),
             rng: Pcg64Mcg::seed_from_u64(config.seed ^ 0x1ea7_0e72),
@@ -168,25 +187,12 @@ impl Trainer {
             )?,
             progress: progress_bar(config.total_env_steps, show_progress),
             interrupted: Arc::new(AtomicBool::new(false)),
-            mappo: {
-                if let Some(ckpt) = &resumed {
-                    ckpt.restore(&mut mappo)?;
-                }
-                mappo
-            },
+            mappo,
             config,
             run_dir,
         };
         if let Some(ckpt) = resumed {
             let s = ckpt.state;
-            let levels = trainer.config.sim.curriculum.densities.len();
-            if s.curriculum.level >= levels || s.curriculum.steps_per_level.len() != MAX_LEVEL + 1 {
-                bail!(
-                    "checkpoint {}: its curriculum state (level {}) does not fit the run's {levels} levels",
-                    ckpt.path.display(),
-                    s.curriculum.level
-                );
-            }
             trainer.chunks_dropped_before = s.chunks_dropped;
             trainer.chunks_rejected_before = s.chunks_rejected;
             trainer.curriculum = s.curriculum;
@@ -246,7 +252,8 @@ impl Trainer {
         )
     }
 
-    fn train(mut self) -> anyhow::Result<()> {
+    /// Runs the loop; `_lock` holds the run directory until it returns.
+    fn train(mut self, _lock: RunDirLock) -> anyhow::Result<()> {
         let mut transport = self.start_transport()?;
         transport.publish_control(self.curriculum.level as u32, Mode::Train, false)?;
         self.publish(&mut transport)?;
