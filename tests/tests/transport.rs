@@ -323,6 +323,38 @@ fn an_actor_blocked_on_a_learner_that_stopped_reading_gives_up_after_its_timeout
 }
 
 #[test]
+fn an_actor_killed_again_and_again_before_its_first_chunk_is_started_again_each_time() {
+    let run_id = unique_run_id(11);
+    let (mut sut, _l, reference) = start(run_id, 1, None);
+    // No weights yet: the actor waits for them and delivers nothing before it is killed.
+    for kill in 1..=4 {
+        let pid = sut.actor_pid(0).unwrap();
+        let status = std::process::Command::new("kill")
+            .args(["-KILL", &pid.to_string()])
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let deadline = std::time::Instant::now() + TIMEOUT;
+        while sut.stats().actors[0].respawns < kill {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "kill {kill}: no respawn"
+            );
+            match sut.collect(1, Duration::from_millis(300)) {
+                Err(TransportError::Timeout(..)) => {}
+                Err(e) => panic!("kill {kill} ended the run: {e}"),
+                Ok(_) => panic!("no chunk can come before the weights"),
+            }
+        }
+    }
+    sut.publish_weights(0, &weights_of(&reference), &[])
+        .unwrap();
+    drop(sut.collect(2, TIMEOUT).unwrap());
+    assert_eq!(sut.stats().actors[0].respawns, 4);
+    sut.shutdown(Duration::from_secs(10)).unwrap();
+}
+
+#[test]
 fn an_actor_that_fails_at_every_start_is_reported_not_restarted_forever() {
     let run_id = unique_run_id(8);
     let mut l = launch(run_id, None);

@@ -71,9 +71,21 @@ pub struct ActorStats {
     failed_starts: u32,
 }
 
-/// An actor that ends this many times in a row without delivering a chunk is not started again:
-/// it is failing at start-up (a bad configuration, a mismatched build), not being killed.
+/// An actor that ends this many times in a row without delivering a chunk, by itself rather
+/// than [`killed_from_outside`], is not started again: it is failing at start-up (a bad
+/// configuration, a mismatched build).
 const MAX_FAILED_STARTS: u32 = 3;
+
+/// Whether a process ended by a signal that comes from outside it — SIGHUP, SIGINT, SIGQUIT,
+/// SIGKILL (also the OOM killer's) or SIGTERM — rather than by exiting or by a fault of its own
+/// (SIGSEGV, SIGABRT, …).
+fn killed_from_outside(status: std::process::ExitStatus) -> bool {
+    use std::os::unix::process::ExitStatusExt;
+    matches!(
+        status.signal(),
+        Some(libc::SIGHUP | libc::SIGINT | libc::SIGQUIT | libc::SIGKILL | libc::SIGTERM)
+    )
+}
 
 /// Counters over the whole run.
 #[derive(Debug, Clone, Default)]
@@ -541,7 +553,10 @@ impl Transport {
             if let Some(status) = exited {
                 self.children[k] = None;
                 let stats = &mut self.stats.actors[k];
-                if stats.next_sequence == 0 {
+                if killed_from_outside(status) {
+                    // Someone stopped it (a kill, the OOM killer): not a failure to start.
+                    tracing::warn!(actor = k, %status, "actor was killed");
+                } else if stats.next_sequence == 0 {
                     stats.failed_starts += 1;
                     if stats.failed_starts >= MAX_FAILED_STARTS {
                         return Err(TransportError::ActorKeepsFailing {
