@@ -20,6 +20,7 @@
 //! - no busy polling (a subscriber cannot block by itself, and polling processes on two cores
 //!   collapse throughput): waits block on event listeners.
 
+use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
@@ -246,9 +247,12 @@ fn wait(
     listener: &iceoryx2::port::listener::Listener<ipc::Service>,
     learner_alive: &impl Fn() -> bool,
 ) -> Result<()> {
-    listener
-        .timed_wait(|_| {}, LIVENESS_POLL)
-        .map_err(ipc("waiting for the learner"))?;
+    // A signal that interrupts the wait (SIGCONT after a SIGSTOP, say) is a wake-up like any
+    // other: the actor looks again and goes on.
+    match listener.timed_wait(|_| {}, LIVENESS_POLL) {
+        Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+        Err(e) => return Err(ipc("waiting for the learner")(e)),
+    }
     if learner_alive() {
         Ok(())
     } else {

@@ -389,6 +389,78 @@ fn bad_training_input_is_refused_by_name() {
     );
 }
 
+fn signal(name: &str, pid: u32) {
+    let sent = Command::new("kill")
+        .args([&format!("-{name}"), &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill -{name} {pid}");
+}
+
+/// A stopped (SIGSTOP) actor does not end the run: continued, it goes on delivering; stopped
+/// again, the learner still answers Ctrl-C at once instead of after its 300-s collect timeout.
+#[test]
+fn a_stopped_actor_goes_on_when_continued_and_does_not_deafen_the_learner() {
+    let dir = scratch("sigstop");
+    let (scenario, training) = write_configs(&dir);
+    let run = dir.join("run");
+    let mut learner = relform()
+        .args([
+            "train",
+            "--no-progress",
+            "--seed",
+            "4",
+            "--checkpoint-every",
+            "1000",
+            "--total-env-steps",
+            "1M",
+        ])
+        .args(run_files(&scenario, &training, &run))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = learner.id();
+    wait_for("iteration 2", Duration::from_secs(240), || {
+        metrics(&run).len() >= 2
+    });
+    let actor = children(pid)[0];
+    signal("STOP", actor);
+    std::thread::sleep(Duration::from_secs(2));
+    signal("CONT", actor);
+    let resumed_at = metrics(&run).len();
+    wait_for("iterations after SIGCONT", Duration::from_secs(120), || {
+        metrics(&run).len() >= resumed_at + 2
+    });
+    assert!(
+        alive(actor),
+        "the continued actor went on; it was not replaced"
+    );
+
+    signal("STOP", actor);
+    std::thread::sleep(Duration::from_secs(1));
+    signal("INT", pid);
+    // Well inside the collect timeout (300 s): the wait looks at the interrupt flag.
+    wait_for("the learner to stop", Duration::from_secs(60), || {
+        !alive(pid)
+    });
+    let status = learner.wait().unwrap();
+    assert!(
+        status.success(),
+        "an interrupted run ends cleanly: {status}"
+    );
+    // The learner's shutdown killed the stopped actor after its grace, or it exits once
+    // continued and sees the learner gone.
+    let _ = Command::new("kill")
+        .args(["-CONT", &actor.to_string()])
+        .status();
+    let ckpt = learner::run::checkpoint::Checkpoint::load(&run).expect("a checkpoint on Ctrl-C");
+    assert_eq!(ckpt.state.iteration, metrics(&run).len() as u64);
+    wait_for("the actor to exit", Duration::from_secs(30), || {
+        !alive(actor)
+    });
+}
+
 #[test]
 fn ctrl_c_checkpoints_and_stops_the_actors() {
     let dir = scratch("interrupt");

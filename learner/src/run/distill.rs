@@ -47,7 +47,7 @@ use crate::run::launch::{
 use crate::run::lock::RunDirLock;
 use crate::run::metrics::EpisodeMetrics;
 use crate::run::scenario::load_config;
-use crate::run::transport::Transport;
+use crate::run::transport::{Transport, TransportError};
 
 /// The metrics file of a distillation run.
 pub const METRICS_FILE: &str = "distill.jsonl";
@@ -324,6 +324,7 @@ impl Distillation {
     /// Runs the loop; `_lock` holds the run directory until it returns.
     fn run(mut self, _lock: RunDirLock) -> anyhow::Result<()> {
         let mut transport = self.start_transport()?;
+        transport.set_interrupt(Arc::clone(&self.interrupted));
         transport.publish_control(self.config.sim.scenario.level as u32, Mode::Train, false)?;
         self.publish(&mut transport, 0)?;
         let run_dir = self.session.run_dir.clone();
@@ -357,7 +358,12 @@ impl Distillation {
                     return Ok("KL converged");
                 }
                 let t0 = Instant::now();
-                let batch = transport.collect(r.actors * r.chunks_per_actor, COLLECT_TIMEOUT)?;
+                let batch = match transport.collect(r.actors * r.chunks_per_actor, COLLECT_TIMEOUT)
+                {
+                    Ok(batch) => batch,
+                    Err(TransportError::Interrupted) => return Ok("interrupted"),
+                    Err(e) => return Err(e.into()),
+                };
                 let views = batch.views()?;
                 let records: Vec<EpisodeRecord> = views
                     .iter()

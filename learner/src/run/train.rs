@@ -35,7 +35,7 @@ use crate::run::launch::{
 };
 use crate::run::lock::RunDirLock;
 use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
-use crate::run::transport::Transport;
+use crate::run::transport::{Transport, TransportError};
 
 /// The default budget of `relform train`.
 pub const DEFAULT_TOTAL_ENV_STEPS: u64 = 10_000_000;
@@ -255,6 +255,7 @@ impl Trainer {
     /// Runs the loop; `_lock` holds the run directory until it returns.
     fn train(mut self, _lock: RunDirLock) -> anyhow::Result<()> {
         let mut transport = self.start_transport()?;
+        transport.set_interrupt(Arc::clone(&self.interrupted));
         transport.publish_control(self.curriculum.level as u32, Mode::Train, false)?;
         self.publish(&mut transport)?;
         let r = self.config.rollout.clone();
@@ -275,7 +276,12 @@ impl Trainer {
                 && !self.interrupted.load(Ordering::SeqCst)
             {
                 let t0 = Instant::now();
-                let batch = transport.collect(chunks, COLLECT_TIMEOUT)?;
+                let batch = match transport.collect(chunks, COLLECT_TIMEOUT) {
+                    Ok(batch) => batch,
+                    // Ctrl-C while waiting: the last whole iteration is checkpointed below.
+                    Err(TransportError::Interrupted) => break,
+                    Err(e) => return Err(e.into()),
+                };
                 let collect_s = t0.elapsed().as_secs_f64();
                 let views = batch.views()?;
                 let records: Vec<EpisodeRecord> = views

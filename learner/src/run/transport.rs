@@ -24,6 +24,8 @@ use std::ffi::OsString;
 use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use shm_schema::control::Control;
@@ -33,6 +35,9 @@ use shm_schema::{ALIGNMENT, services};
 
 /// How long [`Transport::collect`] waits on its listener before checking the actors' liveness.
 const LIVENESS_POLL: Duration = Duration::from_millis(100);
+/// How long [`Transport::collect`] waits without a chunk before it names the actors it waits
+/// for (a stopped or stuck process otherwise stalls a run in silence).
+const STALL_WARNING: Duration = Duration::from_secs(30);
 
 /// How to start actor k: `program args... --actor-id k`.
 #[derive(Debug, Clone)]
@@ -121,6 +126,9 @@ pub enum TransportError {
     },
     #[error("no chunk for {0:?} while waiting for {1} more")]
     Timeout(Duration, usize),
+    /// The interrupt flag ([`Transport::set_interrupt`]) was raised while waiting for chunks.
+    #[error("interrupted while waiting for chunks")]
+    Interrupted,
     #[error(
         "actor {actor} ended {starts} times in a row before delivering a chunk (last: {status}); its stderr says why"
     )]
@@ -211,6 +219,7 @@ pub struct Transport {
     control_sequence: u64,
     last_control: Control,
     stats: TransportStats,
+    interrupt: Option<Arc<AtomicBool>>,
 }
 
 impl Transport {
@@ -332,6 +341,7 @@ impl Transport {
             version: 0,
             control_sequence: 0,
             last_control: Control::default(),
+            interrupt: None,
         };
         for k in 0..transport.settings.actors {
             transport.spawn(k)?;
@@ -438,17 +448,47 @@ impl Transport {
     pub fn collect(&mut self, count: usize, timeout: Duration) -> Result<Batch, TransportError> {
         let mut samples = Vec::with_capacity(count);
         let mut last_progress = Instant::now();
+        let mut warned = false;
         while samples.len() < count {
             let before = samples.len();
             self.drain_into(&mut samples, count)?;
             if samples.len() > before {
                 last_progress = Instant::now();
+                warned = false;
             }
             if samples.len() >= count {
                 break;
             }
+            if self
+                .interrupt
+                .as_ref()
+                .is_some_and(|flag| flag.load(Ordering::SeqCst))
+            {
+                return Err(TransportError::Interrupted);
+            }
             if last_progress.elapsed() > timeout {
                 return Err(TransportError::Timeout(timeout, count - samples.len()));
+            }
+            if !warned && last_progress.elapsed() > STALL_WARNING {
+                warned = true;
+                let silent: Vec<String> = (0..self.children.len())
+                    .filter(|&k| {
+                        !samples
+                            .iter()
+                            .any(|s| s.user_header().actor_id as usize == k)
+                    })
+                    .map(|k| match self.actor_pid(k) {
+                        Some(pid) => format!("actor {k} (pid {pid})"),
+                        None => format!("actor {k}"),
+                    })
+                    .collect();
+                tracing::warn!(
+                    waited_s = last_progress.elapsed().as_secs(),
+                    "no chunk for {} s from {}: a stopped (SIGSTOP) or stuck process? The run waits up to {} s",
+                    last_progress.elapsed().as_secs(),
+                    silent.join(", "),
+                    timeout.as_secs()
+                );
             }
             // A signal (Ctrl-C, which the trainer turns into a checkpoint) ends the wait early;
             // that is a wake-up like any other, not a failure of the transport.
@@ -541,6 +581,12 @@ impl Transport {
             });
         }
         Ok(())
+    }
+
+    /// A flag whose raising ends a [`Transport::collect`] wait with
+    /// [`TransportError::Interrupted`] (the learner's Ctrl-C).
+    pub fn set_interrupt(&mut self, flag: Arc<AtomicBool>) {
+        self.interrupt = Some(flag);
     }
 
     /// Respawns actors whose process ended, after cleaning up their shared-memory resources.
