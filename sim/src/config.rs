@@ -468,6 +468,24 @@ impl Default for CollisionMargins {
     }
 }
 
+/// The upper bounds of the values whose size costs memory or time: beyond them a value is a
+/// typo (an extra zero) that would exhaust the machine, and [`SimConfig::validate`] refuses it
+/// by name.
+pub mod limits {
+    /// Agent slots N_max: every observation has 4·(N_max − 1) + 6 floats and the critic's
+    /// N_max times that.
+    pub const MAX_AGENTS: usize = 64;
+    /// Control sub-steps per decision (the MVE setting uses 100).
+    pub const MAX_SUBSTEPS: u32 = 10_000;
+    /// Lidar rays: a 0.1° resolution (the MVE setting uses 360).
+    pub const MAX_LIDAR_RAYS: usize = 3_600;
+    /// Decision steps of an episode (the default is 500).
+    pub const MAX_EPISODE_LENGTH: u32 = 100_000;
+    /// Obstacles of one episode, at a level's density over the band to the farthest
+    /// destination (level 4 puts about 30 there by default).
+    pub const MAX_OBSTACLES: usize = 100_000;
+}
+
 impl ScenarioConfig {
     /// The area where obstacle centres may stand on the way to a destination `distance` m
     /// ahead, m²: the band [0, distance] × [−w/2, w/2] less the spawn square grown by the
@@ -583,6 +601,7 @@ impl SimConfig {
     }
 
     /// Checks every value against its domain; the error names the key, the value and the reason.
+    /// Values whose size costs memory or time have the upper bounds of [`limits`].
     pub fn validate(&self) -> Result<()> {
         let c = self;
         check(
@@ -591,6 +610,55 @@ impl SimConfig {
             c.agents,
             "a formation needs at least 2 agents",
         )?;
+        check(
+            c.slots() <= limits::MAX_AGENTS,
+            if c.max_agents.is_some() {
+                "max_agents"
+            } else {
+                "agents"
+            },
+            c.slots(),
+            format!(
+                "at most {} agent slots (observations grow with the square of it)",
+                limits::MAX_AGENTS
+            ),
+        )?;
+        check(
+            c.vehicle.substeps <= limits::MAX_SUBSTEPS,
+            "vehicle.substeps",
+            c.vehicle.substeps,
+            format!(
+                "at most {} control sub-steps a decision",
+                limits::MAX_SUBSTEPS
+            ),
+        )?;
+        check(
+            c.lidar.rays <= limits::MAX_LIDAR_RAYS,
+            "lidar.rays",
+            c.lidar.rays,
+            format!(
+                "at most {} rays (a 0.1° resolution)",
+                limits::MAX_LIDAR_RAYS
+            ),
+        )?;
+        check(
+            c.scenario.episode_length <= limits::MAX_EPISODE_LENGTH,
+            "scenario.episode_length",
+            c.scenario.episode_length,
+            format!("at most {} decision steps", limits::MAX_EPISODE_LENGTH),
+        )?;
+        for (i, d) in c.curriculum.densities.iter().enumerate() {
+            let most = c.scenario.obstacle_area(c.scenario.destination_distance[1]) * d;
+            check(
+                !(most > limits::MAX_OBSTACLES as f32),
+                format!("curriculum.densities[{i}]"),
+                d,
+                format!(
+                    "at most {} obstacles an episode: this density puts {most:.0} in the band",
+                    limits::MAX_OBSTACLES
+                ),
+            )?;
+        }
         if let Some(slots) = c.max_agents {
             check(
                 slots >= c.agents,

@@ -904,6 +904,26 @@ mod config_errors {
     }
 
     #[test]
+    fn values_that_would_exhaust_memory_or_time_are_refused_by_name() {
+        for (toml, field) in [
+            (
+                "[curriculum]\ndensities = [0.0, 1000000.0]\n",
+                "curriculum.densities[1]",
+            ),
+            ("[lidar]\nrays = 100000000\n", "lidar.rays"),
+            (
+                "[scenario]\nepisode_length = 4294967295\n",
+                "scenario.episode_length",
+            ),
+            ("agents = 4\nmax_agents = 1000\n", "max_agents"),
+            ("[vehicle]\nsubsteps = 1000000\n", "vehicle.substeps"),
+        ] {
+            let e = error_of(toml);
+            assert!(e.contains(field) && e.contains("at most"), "{toml}: {e}");
+        }
+    }
+
+    #[test]
     fn a_clearance_that_leaves_no_room_for_obstacles_is_refused() {
         let e = error_of("[scenario]\nobstacle_band_width = 4.0\nobstacle_clearance = 45.0\n");
         assert!(

@@ -488,6 +488,26 @@ mod refusals {
     }
 
     #[test]
+    fn a_rollout_chunk_that_would_fill_shared_memory_is_refused() {
+        let dir = scratch("huge-chunk");
+        let run = dir.join("run");
+        let err = refused(&[
+            "train",
+            "--actors",
+            "1",
+            "--envs-per-actor",
+            "100000",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ]);
+        assert!(
+            err.contains("rollout.envs") && err.contains("GB of shared memory"),
+            "{err}"
+        );
+        assert!(!run.exists(), "nothing is written");
+    }
+
+    #[test]
     fn an_evaluation_of_no_episodes_is_refused() {
         let err = refused(&["eval", "--episodes", "0"]);
         assert!(err.contains("--episodes 0"), "{err}");

@@ -6,7 +6,9 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-use sim::SimConfig;
+use actors::policy::HIDDEN;
+use shm_schema::rollout_chunk::{ChunkDims, ChunkLayout, flags};
+use sim::{ObsLayout, SimConfig};
 
 use crate::algo::curriculum::CurriculumPlan;
 use crate::algo::distill::DistillConfig;
@@ -28,6 +30,10 @@ pub enum RolloutMode {
 /// number of cores. 32 is the layout every result in docs/RESULTS.md was trained with on 2
 /// cores (2 actors × 16 environments).
 pub const DEFAULT_ENVS: usize = 32;
+
+/// The largest rollout chunk an actor may write, bytes: each actor's shared memory holds a few
+/// of them (docs/TRANSPORT.md), so a chunk of gigabytes is a typo that would fill /dev/shm.
+pub const MAX_CHUNK_BYTES: usize = 1 << 30;
 
 /// The shape of one iteration's data. Read through [`RolloutTable`], so a file may name the
 /// total `envs` (the default) or `envs_per_actor`.
@@ -241,7 +247,45 @@ impl RunConfig {
         if self.total_env_steps == 0 {
             return Err(ConfigError::out_of_range("total_env_steps", 0, "must be ≥ 1").into());
         }
+        let bytes = ChunkLayout::of(&self.chunk_dims(flags::TEACHER_PROBS))
+            .map(|layout| layout.bytes)
+            .unwrap_or(usize::MAX);
+        if bytes > MAX_CHUNK_BYTES {
+            return Err(ConfigError::out_of_range(
+                "rollout.envs",
+                self.rollout.envs,
+                format!(
+                    "each actor's chunk ({} environments × {} steps × {} agent slots) would take {:.1} GB of shared memory; at most {} GiB",
+                    self.rollout.envs_per_actor(),
+                    self.rollout.chunk_steps,
+                    self.sim.slots(),
+                    bytes as f64 / 1e9,
+                    MAX_CHUNK_BYTES >> 30
+                ),
+            )
+            .into());
+        }
         Ok(())
+    }
+
+    /// The dimensions of every rollout chunk of this run; `flags` as in
+    /// `shm_schema::rollout_chunk::flags`.
+    pub fn chunk_dims(&self, flags: u32) -> ChunkDims {
+        let r = &self.rollout;
+        let layout = ObsLayout::new(self.sim.slots());
+        ChunkDims {
+            steps: r.chunk_steps as u32,
+            envs: r.envs_per_actor() as u32,
+            slots: self.sim.slots() as u32,
+            obs_width: layout.width() as u32,
+            shared_width: layout.shared_width() as u32,
+            actions: self.sim.vehicle.actions.len() as u32,
+            hidden: HIDDEN as u32,
+            // Two episode records per environment: an episode lasts at least a step, and
+            // records beyond this wait for the next chunk, so none is lost.
+            max_episodes: (2 * r.envs_per_actor()) as u32,
+            flags,
+        }
     }
 
     pub fn to_toml(&self) -> anyhow::Result<String> {

@@ -41,8 +41,8 @@ use crate::algo::popart::ValueNormalizer;
 use crate::run::checkpoint::{self, Checkpoint, TrainerState};
 use crate::run::config::{RolloutMode, RolloutTable, RunConfig};
 use crate::run::launch::{
-    ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, chunk_dims, publish_network, run_id,
-    set_network_threads, start_actors,
+    ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, publish_network, run_id, set_network_threads,
+    start_actors,
 };
 use crate::run::lock::RunDirLock;
 use crate::run::metrics::EpisodeMetrics;
@@ -292,7 +292,7 @@ impl Distillation {
     fn start_transport(&self) -> anyhow::Result<Transport> {
         let r = &self.config.rollout;
         let net = &self.distiller.net;
-        let dims = chunk_dims(net, r, self.config.sim.slots(), flags::TEACHER_PROBS);
+        let dims = self.config.chunk_dims(flags::TEACHER_PROBS);
         let launch = ActorLaunch {
             run_id: run_id(),
             config_toml: toml::to_string(&self.collect)?,

@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use actors::actor::ActorSettings;
-use actors::policy::{ActorCritic, HIDDEN, ValueScale};
+use actors::policy::{ActorCritic, ValueScale};
 use actors::rollout::{Behaviour, CollectorSettings, DistillSettings};
 use shm_schema::rollout_chunk::ChunkDims;
 use sim::SimConfig;
@@ -121,34 +121,6 @@ impl ActorLaunch {
             per_agent_policies: self.per_agent_policies,
             distill,
         })
-    }
-}
-
-/// Episode records a chunk can carry: two per environment (an episode lasts at least a step,
-/// and records beyond this wait for the next chunk, so none is lost).
-pub fn max_episodes(rollout: &RolloutConfig) -> usize {
-    2 * rollout.envs_per_actor()
-}
-
-/// The dimensions of every chunk of a run whose actors collect for `net` in `rollout`'s layout
-/// with `slots` agent slots; `flags` as in `shm_schema::rollout_chunk::flags`.
-pub fn chunk_dims(
-    net: &ActorCritic,
-    rollout: &RolloutConfig,
-    slots: usize,
-    flags: u32,
-) -> ChunkDims {
-    let shape = net.shape;
-    ChunkDims {
-        steps: rollout.chunk_steps as u32,
-        envs: rollout.envs_per_actor() as u32,
-        slots: slots as u32,
-        obs_width: shape.obs_width as u32,
-        shared_width: shape.shared_width as u32,
-        actions: shape.actions as u32,
-        hidden: HIDDEN as u32,
-        max_episodes: max_episodes(rollout) as u32,
-        flags,
     }
 }
 

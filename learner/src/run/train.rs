@@ -30,8 +30,8 @@ use crate::algo::mappo::Mappo;
 use crate::run::checkpoint::{self, Checkpoint, TrainerState};
 use crate::run::config::{RolloutMode, RunConfig, cores};
 use crate::run::launch::{
-    ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, chunk_dims, max_episodes, publish_network,
-    run_id, set_network_threads, start_actors,
+    ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, publish_network, run_id, set_network_threads,
+    start_actors,
 };
 use crate::run::lock::RunDirLock;
 use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
@@ -218,12 +218,13 @@ impl Trainer {
 
     fn start_transport(&self) -> anyhow::Result<Transport> {
         let r = &self.config.rollout;
+        let dims = self.config.chunk_dims(0);
         let launch = ActorLaunch {
             run_id: run_id(),
             config_toml: toml::to_string(&self.config.sim)?,
             envs: r.envs_per_actor(),
             steps: r.chunk_steps,
-            max_episodes: max_episodes(r),
+            max_episodes: dims.max_episodes as usize,
             // A resumed run must not replay the episodes it already trained on.
             seed: sim::vec_env::episode_seed(self.config.seed, 0, self.iteration),
             sim_threads: r.sim_threads,
@@ -235,7 +236,6 @@ impl Trainer {
             student_drives: false,
             teacher_temperature: 1.0,
         };
-        let dims = chunk_dims(&self.mappo.net, r, self.config.sim.slots(), 0);
         let max_policy_lag = match r.mode {
             RolloutMode::Sync => 0,
             RolloutMode::Async => 1,
