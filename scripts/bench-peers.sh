@@ -12,4 +12,4 @@ source scripts/peers/venv.sh
 peer_venv "${PEER_VENV:-}" mpe2==1.1.1 vmas==1.5.2 jaxmarl==0.2.0 jax torch
 
 cargo build --release --quiet -p learner
-"$venv/bin/python" scripts/peers/bench_peers.py --relform target/release/relform
+"$venv/bin/python" scripts/peers/bench_peers.py --relform "${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"

@@ -13,5 +13,5 @@ source scripts/peers/venv.sh
 peer_venv "${TORCH_VENV:-}" torch
 
 cargo build --release --quiet -p learner
-"$venv/bin/python" scripts/peers/bench_vs_pytorch.py --relform target/release/relform \
+"$venv/bin/python" scripts/peers/bench_vs_pytorch.py --relform "${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}" \
   --iterations "${ITERATIONS:-6}" --rounds "${ROUNDS:-5}"

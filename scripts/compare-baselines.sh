@@ -22,7 +22,7 @@ figure=docs/images/results/baselines.png
 mkdir -p "$out"
 
 cargo build --release --quiet -p learner
-relform=target/release/relform
+relform="${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"
 
 if [ ! -f "$leader_follower" ]; then
   "$relform" train --no-progress --config configs/leader-follower.toml \

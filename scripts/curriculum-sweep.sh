@@ -19,7 +19,7 @@ out="${1:-runs/sweep}"
 mkdir -p "$out"
 
 cargo build --release --quiet -p learner
-relform=target/release/relform
+relform="${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"
 
 train() { # name, then relform train flags
   local name="$1"; shift

@@ -19,7 +19,7 @@ out="${OUT:-runs/robustness}"
 mkdir -p "$out"
 
 cargo build --release --quiet -p learner
-relform=target/release/relform
+relform="${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"
 
 # name, range σ (m), bearing σ (degrees), dropout
 rows=(

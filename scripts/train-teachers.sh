@@ -19,7 +19,7 @@ declare -A budget=([3]="${STEPS_3:-2M}" [4]="${STEPS_4:-2M}" [5]="${STEPS_5:-2M}
 declare -A shape=([3]=triangle [4]=square [5]=pentagon)
 
 cargo build --release --quiet -p learner
-relform=target/release/relform
+relform="${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"
 mkdir -p "$out"
 for n in 3 4 5; do
   run="$out/$n"

@@ -21,7 +21,13 @@ fn main() -> anyhow::Result<()> {
     );
     let config = args.next().map(PathBuf::from);
     let seed: u64 = args.next().map_or(Ok(1000), |s| s.parse())?;
-    let relform = PathBuf::from("target/release/relform");
+    // The release build of this workspace, wherever CARGO_TARGET_DIR puts it (RELFORM overrides).
+    let relform = std::env::var_os("RELFORM")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(std::env::var_os("CARGO_TARGET_DIR").unwrap_or_else(|| "target".into()))
+                .join("release/relform")
+        });
     if !relform.exists() {
         bail!(
             "{} is missing: run `cargo build --release` first",

@@ -134,6 +134,19 @@ mod sim {
     }
 
     #[test]
+    fn a_command_prints_no_iceoryx2_start_up_warning() {
+        let dir = scratch("quiet");
+        let out = relform()
+            .args(["sim", "--episodes", "1", "--trace"])
+            .arg(dir.join("t.jsonl"))
+            .output()
+            .unwrap();
+        stdout_of(&out);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("No config file was loaded"), "{err}");
+    }
+
+    #[test]
     fn sim_refuses_an_unknown_controller() {
         let out = relform()
             .args(["sim", "--controller", "telepathy"])

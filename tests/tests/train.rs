@@ -512,25 +512,27 @@ fn async_actors_keep_the_policy_lag_at_most_one() {
     let dir = scratch("async");
     let (scenario, training) = write_configs(&dir);
     let run = dir.join("run");
-    stdout_of(
-        &relform()
-            .args([
-                "train",
-                "--no-progress",
-                "--async",
-                "--actors",
-                "2",
-                "--total-env-steps",
-                "16k",
-            ])
-            .args(run_files(&scenario, &training, &run))
-            .output()
-            .unwrap(),
-    );
+    let out = relform()
+        .args([
+            "train",
+            "--no-progress",
+            "--async",
+            "--actors",
+            "2",
+            "--total-env-steps",
+            "16k",
+        ])
+        .args(run_files(&scenario, &training, &run))
+        .output()
+        .unwrap();
+    stdout_of(&out);
     let lines = metrics(&run);
     // Two actors of 800 env steps a chunk: 1600 an iteration.
     assert_eq!(lines.len(), 10);
     for m in &lines {
         assert!(m["policy_lag"].as_u64().unwrap() <= 1, "{m}");
     }
+    // A chunk dropped for staleness was received: the next one's sequence is no jump.
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("rollout sequence jumped"), "{err}");
 }

@@ -61,6 +61,9 @@ where
     T: Into<OsString> + Clone,
 {
     init_logging();
+    // Before any iceoryx2 call (the start-up clean-up reads its configuration): it would warn
+    // on every command that it runs on its built-in defaults, which relform intends.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse_from(args);
     let result = match cli.command {
         Command::Train(args) => train::run(args),

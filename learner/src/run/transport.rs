@@ -535,16 +535,7 @@ impl Transport {
                 self.stats.last_rejection = Some(e.to_string());
                 continue;
             }
-            let lag = self.version.saturating_sub(header.policy_version);
-            if lag > self.settings.max_policy_lag {
-                tracing::warn!(
-                    actor = header.actor_id,
-                    lag,
-                    "dropped a rollout chunk: policy too stale"
-                );
-                self.stats.dropped_stale += 1;
-                continue;
-            }
+            // A stale chunk was received, not lost: its sequence number counts as seen.
             let actor = &mut self.stats.actors[header.actor_id as usize];
             if header.sequence != actor.next_sequence {
                 tracing::warn!(
@@ -555,6 +546,16 @@ impl Transport {
                 );
             }
             actor.next_sequence = header.sequence + 1;
+            let lag = self.version.saturating_sub(header.policy_version);
+            if lag > self.settings.max_policy_lag {
+                tracing::warn!(
+                    actor = header.actor_id,
+                    lag,
+                    "dropped a rollout chunk: policy too stale"
+                );
+                self.stats.dropped_stale += 1;
+                continue;
+            }
             actor.chunks += 1;
             samples.push(sample);
         }
