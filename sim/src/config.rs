@@ -650,7 +650,7 @@ impl SimConfig {
         for (i, d) in c.curriculum.densities.iter().enumerate() {
             let most = c.scenario.obstacle_area(c.scenario.destination_distance[1]) * d;
             check(
-                !(most > limits::MAX_OBSTACLES as f32),
+                most.is_nan() || most <= limits::MAX_OBSTACLES as f32,
                 format!("curriculum.densities[{i}]"),
                 d,
                 format!(

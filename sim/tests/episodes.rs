@@ -134,7 +134,7 @@ fn a_runs_episodes_do_not_depend_on_how_many_actors_share_its_envs() {
         assert_eq!(w.dones, dones);
     }
     let seeds = |env: &mut VecEnv| env.drain_finished().map(|s| s.seed).collect::<Vec<_>>();
-    let mut split: Vec<u64> = halves.iter_mut().flat_map(|e| seeds(e)).collect();
+    let mut split: Vec<u64> = halves.iter_mut().flat_map(&seeds).collect();
     let mut all = seeds(&mut whole);
     split.sort_unstable();
     all.sort_unstable();

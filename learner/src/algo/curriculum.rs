@@ -135,7 +135,7 @@ impl CurriculumPlan {
                         "must be in [0, 1]",
                     ));
                 }
-                if !(r.max_formation_error >= 0.0) {
+                if r.max_formation_error.is_nan() || r.max_formation_error < 0.0 {
                     return Err(ConfigError::out_of_range(
                         "curriculum.adaptive.max_formation_error",
                         r.max_formation_error,

@@ -87,7 +87,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             total_env_steps: args.total_env_steps,
         },
         None => TrainStart::Fresh {
-            config: fresh_config(&args)?,
+            config: Box::new(fresh_config(&args)?),
             run_dir: args.run_dir.clone(),
         },
     };

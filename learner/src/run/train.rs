@@ -46,7 +46,10 @@ pub const DEFAULT_CHECKPOINT_EVERY: u64 = 10;
 #[derive(Debug, Clone)]
 pub enum TrainStart {
     /// A new run of `config` in `run_dir`, which must not hold a run yet.
-    Fresh { config: RunConfig, run_dir: PathBuf },
+    Fresh {
+        config: Box<RunConfig>,
+        run_dir: PathBuf,
+    },
     /// The run in `from` (a run directory or its checkpoint file), with a new budget if given.
     Resume {
         from: PathBuf,
@@ -88,6 +91,7 @@ pub fn train(session: TrainSession) -> anyhow::Result<()> {
             (config, Some(ckpt), None, run_dir)
         }
         TrainStart::Fresh { config, run_dir } => {
+            let config = *config;
             config.validate()?;
             let init = config
                 .init_from

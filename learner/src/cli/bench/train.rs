@@ -34,7 +34,7 @@ impl TrainBenchArgs {
         TrainBench {
             actors: self.actors.clone(),
             threads: self.threads.clone(),
-            envs_per_actor: self.envs_per_actor.clone(),
+            envs_per_actor: self.envs_per_actor,
             iterations: self.iterations,
             config: self.config.clone(),
             r#async: self.r#async,
