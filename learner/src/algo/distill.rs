@@ -30,7 +30,7 @@ use actors::policy::{ActorCritic, HIDDEN, log_softmax};
 use shm_schema::rollout_chunk::ChunkView;
 
 use crate::algo::error::ConfigError;
-use crate::algo::mappo::{MappoConfig, UpdateError, finite};
+use crate::algo::mappo::{MappoConfig, UpdateError, finite, validate_optimizer};
 use crate::algo::optim::{Adam, AdamConfig, clip_factor, gradient_norm};
 use crate::algo::sequences::{Network, SequenceLayout, episode_masks, start_states};
 
@@ -127,35 +127,13 @@ impl DistillConfig {
                 "must be ≥ 0",
             );
         }
-        if !(self.max_grad_norm > 0.0 && self.max_grad_norm.is_finite()) {
-            return bad(
-                "max_grad_norm",
-                self.max_grad_norm.to_string(),
-                "must be positive",
-            );
-        }
-        if self.data_chunk_length == 0 || !chunk_steps.is_multiple_of(self.data_chunk_length) {
-            return bad(
-                "data_chunk_length",
-                self.data_chunk_length.to_string(),
-                &format!("must divide the rollout chunk's {chunk_steps} steps"),
-            );
-        }
-        let a = &self.adam;
-        if !(a.lr > 0.0 && a.lr.is_finite()) {
-            return bad("adam.lr", a.lr.to_string(), "must be positive");
-        }
-        if !((0.0..1.0).contains(&a.beta1) && (0.0..1.0).contains(&a.beta2)) {
-            return bad(
-                "adam.beta1/beta2",
-                format!("{}/{}", a.beta1, a.beta2),
-                "must be in [0, 1)",
-            );
-        }
-        if !(a.eps > 0.0 && a.eps.is_finite()) {
-            return bad("adam.eps", a.eps.to_string(), "must be positive");
-        }
-        Ok(())
+        validate_optimizer(
+            "distill",
+            &self.adam,
+            self.max_grad_norm,
+            self.data_chunk_length,
+            chunk_steps,
+        )
     }
 }
 

@@ -153,34 +153,13 @@ impl MappoConfig {
         if self.minibatches == 0 {
             return bad("minibatches", "0".into(), "must be ≥ 1");
         }
-        if !(self.max_grad_norm > 0.0 && self.max_grad_norm.is_finite()) {
-            return bad(
-                "max_grad_norm",
-                self.max_grad_norm.to_string(),
-                "must be positive",
-            );
-        }
-        if self.data_chunk_length == 0 || !chunk_steps.is_multiple_of(self.data_chunk_length) {
-            return bad(
-                "data_chunk_length",
-                self.data_chunk_length.to_string(),
-                &format!("must divide the rollout chunk's {chunk_steps} steps"),
-            );
-        }
-        let a = &self.adam;
-        if !(a.lr > 0.0 && a.lr.is_finite()) {
-            return bad("adam.lr", a.lr.to_string(), "must be positive");
-        }
-        if !((0.0..1.0).contains(&a.beta1) && (0.0..1.0).contains(&a.beta2)) {
-            return bad(
-                "adam.beta1/beta2",
-                format!("{}/{}", a.beta1, a.beta2),
-                "must be in [0, 1)",
-            );
-        }
-        if !(a.eps > 0.0 && a.eps.is_finite()) {
-            return bad("adam.eps", a.eps.to_string(), "must be positive");
-        }
+        validate_optimizer(
+            "mappo",
+            &self.adam,
+            self.max_grad_norm,
+            self.data_chunk_length,
+            chunk_steps,
+        )?;
         if !(self.normalizer_beta > 0.0 && self.normalizer_beta < 1.0) {
             return bad(
                 "normalizer_beta",
@@ -190,6 +169,53 @@ impl MappoConfig {
         }
         Ok(())
     }
+}
+
+/// Checks the settings MAPPO and distillation share — Adam, the gradient clip and the recurrent
+/// sequence length, which must divide the rollout chunk's `chunk_steps` — naming each as
+/// `table.field`.
+pub(crate) fn validate_optimizer(
+    table: &str,
+    adam: &AdamConfig,
+    max_grad_norm: f64,
+    data_chunk_length: usize,
+    chunk_steps: usize,
+) -> Result<(), ConfigError> {
+    let bad = |field: &str, value: String, why: &str| {
+        Err(ConfigError::out_of_range(
+            format!("{table}.{field}"),
+            value,
+            why,
+        ))
+    };
+    if !(max_grad_norm > 0.0 && max_grad_norm.is_finite()) {
+        return bad(
+            "max_grad_norm",
+            max_grad_norm.to_string(),
+            "must be positive",
+        );
+    }
+    if data_chunk_length == 0 || !chunk_steps.is_multiple_of(data_chunk_length) {
+        return bad(
+            "data_chunk_length",
+            data_chunk_length.to_string(),
+            &format!("must divide the rollout chunk's {chunk_steps} steps"),
+        );
+    }
+    if !(adam.lr > 0.0 && adam.lr.is_finite()) {
+        return bad("adam.lr", adam.lr.to_string(), "must be positive");
+    }
+    if !((0.0..1.0).contains(&adam.beta1) && (0.0..1.0).contains(&adam.beta2)) {
+        return bad(
+            "adam.beta1/beta2",
+            format!("{}/{}", adam.beta1, adam.beta2),
+            "must be in [0, 1)",
+        );
+    }
+    if !(adam.eps > 0.0 && adam.eps.is_finite()) {
+        return bad("adam.eps", adam.eps.to_string(), "must be positive");
+    }
+    Ok(())
 }
 
 /// Why an update was refused.
