@@ -267,7 +267,9 @@ impl Trainer {
         let per_iteration = r.env_steps_per_iteration();
         let agents = self.config.sim.agents as u64;
         let started = Instant::now();
-        self.progress.set_position(self.env_steps);
+        // Logged before the bar first draws, so the line does not land on it; the bar starts
+        // at a resumed run's steps with its rate estimate reset, so its ETA counts only the
+        // steps this session trains.
         tracing::info!(
             run_dir = %self.run_dir.display(),
             actors = r.actors,
@@ -275,6 +277,8 @@ impl Trainer {
             level = self.curriculum.level,
             "training"
         );
+        self.progress.set_position(self.env_steps);
+        self.progress.reset_eta();
         let outcome = (|| -> anyhow::Result<()> {
             while self.env_steps < self.config.total_env_steps
                 && !self.interrupted.load(Ordering::SeqCst)
