@@ -115,20 +115,26 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
         assert!(std::fs::read(png).unwrap().starts_with(b"\x89PNG"), "{png}");
     }
 
-    // Fine-tuning starts from the run's networks: with no steps of its own, the new run's
-    // policy drives the same episodes exactly as the run's.
+    // Fine-tuning starts from the run's networks: after one iteration that trains only the
+    // critic, the new run's policy drives the same episodes exactly as the run's.
     let tuned = dir.join("tuned");
+    let warm_up = dir.join("warm-up.toml");
+    std::fs::write(
+        &warm_up,
+        format!("{TINY_TRAINING}critic_warmup_iterations = 10\n"),
+    )
+    .unwrap();
     stdout_of(
         &relform()
             .args([
                 "train",
                 "--no-progress",
                 "--total-env-steps",
-                "0",
+                "1",
                 "--init-from",
             ])
             .arg(&run)
-            .args(run_files(&scenario, &training, &tuned))
+            .args(run_files(&scenario, &warm_up, &tuned))
             .output()
             .unwrap(),
     );
