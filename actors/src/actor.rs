@@ -75,9 +75,7 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
     // iceoryx2 warns on every start that it runs on its default configuration; that is intended.
     set_log_level_from_env_or(LogLevel::Error);
     let run = settings.run_id;
-    let node = NodeBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(ipc("creating the actor node"))?;
+    let node = shm_schema::domain::create_node()?;
     let rollouts = node
         .service_builder(&services::rollouts(run)?)
         .publish_subscribe::<[u8]>()

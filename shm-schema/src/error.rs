@@ -1,6 +1,6 @@
 //! The one error type of `shm-schema`.
 
-/// A message that does not match what the receiver expects.
+/// A message that does not match what the receiver expects, or a domain that is not the user's alone.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum Error {
     /// The sender was built with another schema.
@@ -47,6 +47,21 @@ pub enum Error {
         field: &'static str,
         value: u64,
     },
+    /// An element of a section outside its domain (a corrupted or hostile chunk).
+    #[error("{what}: `{field}`[{index}] = {value}, expected {expected}")]
+    Content {
+        what: &'static str,
+        field: &'static str,
+        index: usize,
+        value: String,
+        expected: &'static str,
+    },
+    /// relform's iceoryx2 domain (its directory or its shared memory) is not the user's alone.
+    #[error("{path}: {reason}")]
+    Domain { path: String, reason: String },
+    /// iceoryx2 could not create a node.
+    #[error("creating an iceoryx2 node: {reason}")]
+    Node { reason: String },
     /// A service name could not be formed.
     #[error("service name `{name}`: {reason}")]
     ServiceName { name: String, reason: String },

@@ -6,11 +6,14 @@
 //!   [`rollout_chunk::ChunkLayout::of`];
 //! - [`weights`]: a policy version and its parameters as one flat f32 blob (latest only);
 //! - [`control`]: curriculum level, mode, stop;
-//! - [`services`]: every service name, each scoped by the run id.
+//! - [`services`]: every service name, each scoped by the run id;
+//! - [`domain`]: where those services' files live, closed to other users.
 //!
-//! This crate knows nothing of the simulator or the networks: only sizes, offsets and checks.
+//! This crate knows nothing of the simulator or the networks: only sizes, offsets, names and
+//! checks.
 
 pub mod control;
+pub mod domain;
 mod error;
 pub mod rollout_chunk;
 pub mod services;

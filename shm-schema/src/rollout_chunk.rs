@@ -258,7 +258,8 @@ pub struct ChunkViewMut<'a> {
 
 /// Checks a received chunk against the dimensions the learner expects and borrows its
 /// sections. A chunk of another schema, other dimensions, unknown flags, a payload of the wrong
-/// length or a misaligned payload is an error naming the field; nothing is read out of bounds.
+/// length or a misaligned payload is an error naming the field, and so is an element outside its
+/// section's domain (an action index out of range, a NaN); nothing is read out of bounds.
 pub fn validate<'a>(
     header: &'a ChunkHeader,
     payload: &'a [u8],
@@ -303,7 +304,7 @@ pub fn validate<'a>(
     let e = layout.episodes;
     let episodes: &'a [EpisodeRecord] =
         bytemuck::cast_slice(&payload[e.offset..e.offset + e.len * size_of::<EpisodeRecord>()]);
-    Ok(ChunkView {
+    let view = ChunkView {
         header,
         obs: f32s(layout.obs),
         shared_obs: f32s(layout.shared_obs),
@@ -320,7 +321,85 @@ pub fn validate<'a>(
         critic_hidden: f32s(layout.critic_hidden),
         teacher_probs: f32s(layout.teacher_probs),
         episodes: &episodes[..header.episodes as usize],
-    })
+    };
+    check_contents(&view)?;
+    Ok(view)
+}
+
+/// The first element of `values` that is not `ok`, as an error naming its section and index.
+fn check_section<T: Copy + std::fmt::Display>(
+    field: &'static str,
+    values: &[T],
+    ok: impl Fn(T) -> bool,
+    expected: &'static str,
+) -> Result<()> {
+    match values.iter().position(|&v| !ok(v)) {
+        None => Ok(()),
+        Some(index) => Err(Error::Content {
+            what: WHAT,
+            field,
+            index,
+            value: values[index].to_string(),
+            expected,
+        }),
+    }
+}
+
+/// Every element of a validated chunk inside its section's domain: what the learner indexes
+/// with (actions, dones, active) in range, and every float finite, so that a corrupted chunk is
+/// refused by name instead of indexing out of range or training on NaN.
+fn check_contents(view: &ChunkView<'_>) -> Result<()> {
+    let finite = |x: f32| x.is_finite();
+    let floats = [
+        ("obs", view.obs),
+        ("shared_obs", view.shared_obs),
+        ("log_probs", view.log_probs),
+        ("values", view.values),
+        ("truncation_values", view.truncation_values),
+        ("rewards", view.rewards),
+        ("actor_hidden", view.actor_hidden),
+        ("critic_hidden", view.critic_hidden),
+    ];
+    for (field, values) in floats {
+        check_section(field, values, finite, "a finite number")?;
+    }
+    check_section(
+        "teacher_probs",
+        view.teacher_probs,
+        |p| (0.0..=1.0).contains(&p),
+        "a probability in [0, 1]",
+    )?;
+    let actions = view.header.dims.actions;
+    check_section(
+        "actions",
+        view.actions,
+        |a| a < actions,
+        "an index below dims.actions",
+    )?;
+    check_section("dones", view.dones, |d| d <= 2, "0, 1 or 2")?;
+    check_section("active", view.active, |a| a <= 1, "0 or 1")?;
+    for (index, e) in view.episodes.iter().enumerate() {
+        let statistics = [
+            e.return_total,
+            e.return_form,
+            e.return_navi,
+            e.return_avoid,
+            e.mean_formation_error_normalized,
+            e.second_half_formation_error_normalized,
+            e.final_formation_error_normalized,
+            e.mean_progress_mps,
+        ];
+        if let Some(bad) = statistics.iter().find(|v| !v.is_finite()) {
+            return Err(Error::Content {
+                what: WHAT,
+                field: "episodes",
+                index,
+                value: bad.to_string(),
+                expected: "finite statistics",
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Splits a payload being written into its sections (for the sender).

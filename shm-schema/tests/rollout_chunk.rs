@@ -239,3 +239,34 @@ fn a_misaligned_payload_is_refused() {
     let e = validate(&header(d), &buffer[4..bytes + 4], &d).unwrap_err();
     assert!(matches!(e, Error::Misaligned { .. }), "{e}");
 }
+
+#[test]
+fn an_element_outside_its_sections_domain_is_refused_naming_the_section_and_index() {
+    let d = ChunkDims {
+        flags: flags::TEACHER_PROBS,
+        ..dims()
+    };
+    let h = ChunkHeader {
+        episodes: 1,
+        ..header(d)
+    };
+    let corruptions: [(&str, fn(&mut shm_schema::rollout_chunk::ChunkViewMut<'_>)); 7] = [
+        ("`actions`[3] = 7", |w| w.actions[3] = 7),
+        ("`dones`[5] = 3", |w| w.dones[5] = 3),
+        ("`active`[0] = 2", |w| w.active[0] = 2),
+        ("`rewards`[1] = NaN", |w| w.rewards[1] = f32::NAN),
+        ("`obs`[8] = inf", |w| w.obs[8] = f32::INFINITY),
+        ("`teacher_probs`[2] = 1.5", |w| w.teacher_probs[2] = 1.5),
+        ("`episodes`[0] = NaN", |w| {
+            w.episodes[0].mean_progress_mps = f64::NAN
+        }),
+    ];
+    let mut payload = aligned(ChunkLayout::of(&d).unwrap().bytes);
+    validate(&h, &payload, &d).expect("a zeroed chunk is valid");
+    for (named, corrupt) in corruptions {
+        payload.fill(0);
+        corrupt(&mut carve(&mut payload, &d).unwrap());
+        let e = validate(&h, &payload, &d).unwrap_err().to_string();
+        assert!(e.contains(named), "{named}: {e}");
+    }
+}

@@ -234,6 +234,12 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
     );
     let actors = children(pid);
     assert_eq!(actors.len(), 1, "one actor process");
+    // The kill lands between checkpoints (every 3 iterations): not just after one.
+    wait_for(
+        "an iteration between checkpoints",
+        Duration::from_secs(240),
+        || !metrics(&run).len().is_multiple_of(3),
+    );
     learner.kill().unwrap(); // SIGKILL
     learner.wait().unwrap();
     wait_for(
@@ -305,6 +311,12 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
         .map(|m| m["iteration"].as_u64().unwrap())
         .collect();
     assert_eq!(iterations, (1..=done + 3).collect::<Vec<_>>());
+    // The one actor slot's chunks over the run, carried across the kill by the checkpoint: one
+    // an iteration (sync mode), none lost.
+    let slots = lines.last().unwrap()["actors"].as_array().unwrap().clone();
+    assert_eq!(slots.len(), 1, "{slots:?}");
+    assert_eq!(slots[0]["chunks"].as_u64(), Some(done + 3), "{slots:?}");
+    assert_eq!(slots[0]["lost"].as_u64(), Some(0), "{slots:?}");
 }
 
 #[test]

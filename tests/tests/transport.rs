@@ -195,7 +195,7 @@ fn a_killed_actor_is_respawned_and_only_whole_chunks_are_read() {
         let batch = sut.collect(2, TIMEOUT).unwrap();
         for v in batch.views().unwrap() {
             if v.header.actor_id == 0
-                && sut.stats().actors[0].respawns == 1
+                && sut.stats().actors[0].counts.respawns == 1
                 && v.header.sequence < 3
             {
                 after_respawn += 1;
@@ -206,7 +206,7 @@ fn a_killed_actor_is_respawned_and_only_whole_chunks_are_read() {
         }
     }
     assert_eq!(
-        sut.stats().actors[0].respawns,
+        sut.stats().actors[0].counts.respawns,
         1,
         "the killed actor was started again"
     );
@@ -284,7 +284,7 @@ fn a_slow_learner_makes_the_actor_wait_and_no_chunk_is_lost() {
         "every chunk arrives, in order"
     );
     assert_eq!(
-        sut.stats().actors[0].respawns,
+        sut.stats().actors[0].counts.respawns,
         0,
         "the actor waited rather than failing"
     );
@@ -313,12 +313,12 @@ fn an_actor_blocked_on_a_learner_that_stopped_reading_gives_up_after_its_timeout
     // The learner notices, cleans up and starts it again; the chunk the actor had sent before
     // it blocked is still delivered.
     let mut received = 0;
-    while sut.stats().actors[0].respawns == 0 || received < 3 {
+    while sut.stats().actors[0].counts.respawns == 0 || received < 3 {
         received += sut.collect(1, TIMEOUT).unwrap().len();
     }
     // At least once: on a loaded machine the test may read slowly enough that the restarted
     // actor, with its 0.5 s timeout, gives up again.
-    assert!(sut.stats().actors[0].respawns >= 1);
+    assert!(sut.stats().actors[0].counts.respawns >= 1);
     sut.shutdown(Duration::from_secs(10)).unwrap();
 }
 
@@ -335,7 +335,7 @@ fn an_actor_killed_again_and_again_before_its_first_chunk_is_started_again_each_
             .unwrap();
         assert!(status.success());
         let deadline = std::time::Instant::now() + TIMEOUT;
-        while sut.stats().actors[0].respawns < kill {
+        while sut.stats().actors[0].counts.respawns < kill {
             assert!(
                 std::time::Instant::now() < deadline,
                 "kill {kill}: no respawn"
@@ -350,7 +350,7 @@ fn an_actor_killed_again_and_again_before_its_first_chunk_is_started_again_each_
     sut.publish_weights(0, &weights_of(&reference), &[])
         .unwrap();
     drop(sut.collect(2, TIMEOUT).unwrap());
-    assert_eq!(sut.stats().actors[0].respawns, 4);
+    assert_eq!(sut.stats().actors[0].counts.respawns, 4);
     sut.shutdown(Duration::from_secs(10)).unwrap();
 }
 
@@ -411,10 +411,9 @@ mod bad_chunks {
 
     use super::*;
     use iceoryx2::port::update_connections::UpdateConnections;
-    use iceoryx2::prelude::*;
     use shm_schema::rollout_chunk::ChunkHeader;
 
-    /// Sends one forged chunk from a thread of its own while the learner receives, so the
+    /// Sends one forged chunk (byte k of its payload is `payload_byte(k)`) from a thread of its own while the learner receives, so the
     /// learner's subscriber can connect to the forger's new publisher. The forger lives until
     /// the learner has judged the chunk (a publisher's unread samples go with it).
     fn forge(
@@ -423,10 +422,11 @@ mod bad_chunks {
         dims: ChunkDims,
         edit: impl Fn(&mut ChunkHeader) + Send + 'static,
         payload_len: usize,
+        payload_byte: impl Fn(usize) -> u8 + Send + 'static,
     ) {
         let (judged, wait_judged) = std::sync::mpsc::channel::<()>();
         let forger = std::thread::spawn(move || {
-            let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+            let node = shm_schema::domain::create_node().unwrap();
             let service = node
                 .service_builder(&shm_schema::services::rollouts(run_id).unwrap())
                 .publish_subscribe::<[u8]>()
@@ -452,7 +452,7 @@ mod bad_chunks {
             for _ in 0..2000 {
                 publisher.update_connections().unwrap();
                 let sample = publisher.loan_slice_uninit(payload_len).unwrap();
-                let mut sample = sample.write_from_fn(|_| 0u8);
+                let mut sample = sample.write_from_fn(&payload_byte);
                 *sample.user_header_mut() = header;
                 if sample.send().unwrap() == 1 {
                     wait_judged.recv_timeout(TIMEOUT).ok();
@@ -482,7 +482,14 @@ mod bad_chunks {
         let dims = reference.dims();
         let bytes = ChunkLayout::of(&dims).unwrap().bytes;
 
-        forge(&mut sut, run_id, dims, |h| h.schema_version += 1, bytes);
+        forge(
+            &mut sut,
+            run_id,
+            dims,
+            |h| h.schema_version += 1,
+            bytes,
+            |_| 0,
+        );
         let err = sut.collect(1, Duration::from_millis(300)).err().unwrap();
         assert!(
             matches!(err, TransportError::Timeout(..)),
@@ -496,7 +503,7 @@ mod bad_chunks {
             "{why}"
         );
 
-        forge(&mut sut, run_id, dims, |_| {}, bytes - 64);
+        forge(&mut sut, run_id, dims, |_| {}, bytes - 64, |_| 0);
         assert_eq!(sut.stats().rejected, 2);
         let why = sut.stats().last_rejection.clone().unwrap();
         assert!(
@@ -504,7 +511,14 @@ mod bad_chunks {
             "{why}"
         );
 
-        forge(&mut sut, run_id, dims, |h| h.dims.obs_width += 1, bytes);
+        forge(
+            &mut sut,
+            run_id,
+            dims,
+            |h| h.dims.obs_width += 1,
+            bytes,
+            |_| 0,
+        );
         let why = sut.stats().last_rejection.clone().unwrap();
         assert!(why.contains("obs_width"), "{why}");
         assert_eq!(
@@ -512,5 +526,32 @@ mod bad_chunks {
             3,
             "the learner keeps running and counting"
         );
+    }
+
+    #[test]
+    fn a_chunk_with_an_action_out_of_range_is_refused_naming_the_element() {
+        let run_id = unique_run_id(12);
+        let (mut sut, _l, reference) = start(run_id, 0, None);
+        let dims = reference.dims();
+        let layout = ChunkLayout::of(&dims).unwrap();
+        // actions[1] = 0xffffffff, every other byte 0 (a valid chunk otherwise).
+        let first = layout.actions.offset + 4;
+        forge(
+            &mut sut,
+            run_id,
+            dims,
+            |_| {},
+            layout.bytes,
+            move |k| {
+                if (first..first + 4).contains(&k) {
+                    0xff
+                } else {
+                    0
+                }
+            },
+        );
+        assert_eq!(sut.stats().rejected, 1);
+        let why = sut.stats().last_rejection.clone().unwrap();
+        assert!(why.contains("`actions`[1] = 4294967295"), "{why}");
     }
 }

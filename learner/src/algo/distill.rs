@@ -30,7 +30,7 @@ use actors::policy::{ActorCritic, HIDDEN, log_softmax};
 use shm_schema::rollout_chunk::ChunkView;
 
 use crate::algo::error::ConfigError;
-use crate::algo::mappo::{MappoConfig, UpdateError, finite, validate_optimizer};
+use crate::algo::mappo::{MappoConfig, UpdateError, validate_optimizer};
 use crate::algo::optim::{Adam, AdamConfig, clip_factor, gradient_norm};
 use crate::algo::sequences::{Network, SequenceLayout, episode_masks, start_states};
 
@@ -227,7 +227,7 @@ impl Distiller {
             if own.is_empty() {
                 continue;
             }
-            let memory = self.memory(&own, iteration)?;
+            let memory = self.memory(&own)?;
             for _ in 0..self.config.epochs {
                 for pass in self.epoch(&memory, rng, iteration)? {
                     kl_sum += pass.kl;
@@ -252,7 +252,7 @@ impl Distiller {
     }
 
     /// A teacher's chunks as training sequences.
-    fn memory(&self, chunks: &[&ChunkView<'_>], iteration: u64) -> Result<Memory, UpdateError> {
+    fn memory(&self, chunks: &[&ChunkView<'_>]) -> Result<Memory, UpdateError> {
         let device = self.net.device.clone();
         let d = chunks[0].header.dims;
         let (steps, rows) = (d.steps as usize, (d.envs * d.slots) as usize);
@@ -260,21 +260,6 @@ impl Distiller {
         let len = self.config.data_chunk_length;
         let per_chunk = steps / len;
         let sequences = chunks.len() * per_chunk * rows;
-        for (what, ok) in [
-            ("observations", chunks.iter().all(|k| finite(k.obs))),
-            (
-                "teacher probabilities",
-                chunks.iter().all(|k| finite(k.teacher_probs)),
-            ),
-        ] {
-            if !ok {
-                return Err(UpdateError::NotFinite {
-                    iteration,
-                    tensor: what,
-                    detail: "in a rollout chunk".into(),
-                });
-            }
-        }
         let masks: Vec<Vec<f32>> = chunks.iter().map(|k| episode_masks(k)).collect();
         let h0 = start_states(
             &self.net,

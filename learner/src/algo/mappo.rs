@@ -328,7 +328,8 @@ impl Mappo {
     }
 
     /// One MAPPO update on a batch of chunks; `iteration` (the run's, from 1) names it in errors
-    /// and decides the critic's warm-up.
+    /// and decides the critic's warm-up. The chunks are as `validate` admits them (every float
+    /// finite, every index in range); a loss that turns non-finite refuses the update.
     pub fn update(
         &mut self,
         chunks: &[ChunkView<'_>],
@@ -336,7 +337,7 @@ impl Mappo {
         iteration: u64,
     ) -> Result<UpdateStats, UpdateError> {
         let mut timing = UpdateTiming::default();
-        let batch = self.prepare(chunks, iteration, &mut timing)?;
+        let batch = self.prepare(chunks, &mut timing)?;
         let c = self.config.clone();
         let mut stats = UpdateStats {
             explained_variance: batch.explained_variance,
@@ -396,7 +397,6 @@ impl Mappo {
     fn prepare(
         &mut self,
         chunks: &[ChunkView<'_>],
-        iteration: u64,
         timing: &mut UpdateTiming,
     ) -> Result<Batch, UpdateError> {
         let started = Instant::now();
@@ -412,20 +412,6 @@ impl Mappo {
         let len = c.data_chunk_length;
         let per_chunk = steps / len;
         let sequences = chunks.len() * per_chunk * rows;
-
-        for (tensor, ok) in [
-            ("observations", chunks.iter().all(|k| finite(k.obs))),
-            (
-                "shared observations",
-                chunks.iter().all(|k| finite(k.shared_obs)),
-            ),
-            ("rewards", chunks.iter().all(|k| finite(k.rewards))),
-            ("stored values", chunks.iter().all(|k| finite(k.values))),
-        ] {
-            if !ok {
-                return Err(not_finite(iteration, tensor, "in a rollout chunk"));
-            }
-        }
 
         let mut advantages = Vec::with_capacity(chunks.len());
         let mut targets = Vec::with_capacity(chunks.len());
@@ -835,10 +821,6 @@ impl Half {
     }
 }
 
-pub(crate) fn finite(xs: &[f32]) -> bool {
-    xs.iter().all(|x| x.is_finite())
-}
-
 fn not_finite(iteration: u64, tensor: &'static str, detail: &str) -> UpdateError {
     UpdateError::NotFinite {
         iteration,
@@ -1159,26 +1141,5 @@ mod tests {
             .unwrap();
         assert!(mappo.actor_adam.steps() > 0);
         assert_eq!(before, flat_vars(&mappo.actor_vars));
-    }
-
-    #[test]
-    fn a_non_finite_observation_refuses_the_update_and_names_it() {
-        let (mut mappo, mut collector) = setup(10, false);
-        let mut chunks = Chunks::collect(&mut collector, 1);
-        let skip = Chunks::skip(&chunks.buffers[0]);
-        let layout = ChunkLayout::of(&chunks.headers[0].dims).unwrap();
-        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut chunks.buffers[0]);
-        let at = skip + layout.obs.offset + 4 * 5;
-        all[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
-        let before = flat(&mappo.net.params);
-        let err = mappo
-            .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 42)
-            .unwrap_err();
-        let text = err.to_string();
-        assert!(
-            text.contains("iteration 42") && text.contains("observations"),
-            "{text}"
-        );
-        assert_eq!(before, flat(&mappo.net.params), "nothing was applied");
     }
 }

@@ -27,6 +27,7 @@ use crate::algo::mappo::Mappo;
 use crate::algo::optim::Adam;
 use crate::algo::popart::{NormalizerState, ValueNormalization};
 use crate::run::config::RunConfig;
+use crate::run::transport::ActorCounts;
 
 /// Version of the checkpoint format.
 pub const FORMAT: u32 = 1;
@@ -58,6 +59,9 @@ pub struct TrainerState {
     pub chunks_dropped: u64,
     #[serde(default)]
     pub chunks_rejected: u64,
+    /// What each actor slot delivered, over the run so far (empty in earlier checkpoints).
+    #[serde(default)]
+    pub actors: Vec<ActorCounts>,
     /// The run's resolved configuration (`config.toml`).
     pub config_toml: String,
 }
@@ -176,13 +180,20 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
+    /// Reads the checkpoint at `path` (a run directory or a file).
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let path = resolve(path);
         let bytes = std::fs::read(&path)
             .with_context(|| format!("reading checkpoint {}", path.display()))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses and checks a checkpoint's bytes; `path` names it in errors. Any bytes give a
+    /// checkpoint or an error, never a panic (fuzzed: `fuzz/`).
+    pub fn from_bytes(bytes: &[u8], path: PathBuf) -> anyhow::Result<Self> {
         let what = || format!("checkpoint {}", path.display());
-        let file = SafeTensors::deserialize(&bytes).with_context(what)?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).with_context(what)?;
+        let file = SafeTensors::deserialize(bytes).with_context(what)?;
+        let (_, header) = SafeTensors::read_metadata(bytes).with_context(what)?;
         let json = header
             .metadata()
             .as_ref()
@@ -434,6 +445,11 @@ mod tests {
             wall_s: 12.5,
             chunks_dropped: 1,
             chunks_rejected: 0,
+            actors: vec![ActorCounts {
+                chunks: 4,
+                lost: 0,
+                respawns: 1,
+            }],
             config_toml: config.to_toml().unwrap(),
         }
     }

@@ -453,6 +453,7 @@ impl Distillation {
             wall_s,
             chunks_dropped: 0,
             chunks_rejected: 0,
+            actors: Vec::new(),
             config_toml: c.to_toml()?,
         };
         checkpoint::save(

@@ -8,6 +8,7 @@ use std::path::Path;
 use shm_schema::rollout_chunk::EpisodeRecord;
 
 use crate::algo::mappo::UpdateTiming;
+use crate::run::transport::ActorCounts;
 
 /// Means over the episodes that finished in one iteration (all `None` when none did).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -80,6 +81,10 @@ pub struct IterationMetrics {
     /// Chunks dropped for staleness, and refused by validation, over the run so far.
     pub chunks_dropped: u64,
     pub chunks_rejected: u64,
+    /// What each actor slot delivered over the run so far: chunks received, chunks lost (gaps
+    /// in its sequence numbers), restarts.
+    #[serde(default)]
+    pub actors: Vec<ActorCounts>,
     /// Seconds of this iteration spent waiting for chunks, and in the update.
     pub collect_s: f64,
     pub update_s: f64,

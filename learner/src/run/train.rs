@@ -35,7 +35,7 @@ use crate::run::launch::{
 };
 use crate::run::lock::RunDirLock;
 use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
-use crate::run::transport::{Transport, TransportError};
+use crate::run::transport::{ActorCounts, Transport, TransportError, TransportStats};
 
 /// The default budget of `relform train`.
 pub const DEFAULT_TOTAL_ENV_STEPS: u64 = 10_000_000;
@@ -137,6 +137,8 @@ struct Trainer {
     /// Chunks dropped and refused by the transports of earlier sessions of this run.
     chunks_dropped_before: u64,
     chunks_rejected_before: u64,
+    /// What each actor slot delivered in earlier sessions of this run.
+    actors_before: Vec<ActorCounts>,
     metrics: MetricsWriter,
     progress: ProgressBar,
     interrupted: Arc<AtomicBool>,
@@ -185,6 +187,7 @@ impl Trainer {
             wall_before: 0.0,
             chunks_dropped_before: 0,
             chunks_rejected_before: 0,
+            actors_before: Vec::new(),
             metrics: MetricsWriter::open(
                 &run_dir.join("metrics.jsonl"),
                 resumed.as_ref().map_or(0, |c| c.state.iteration),
@@ -199,6 +202,7 @@ impl Trainer {
             let s = ckpt.state;
             trainer.chunks_dropped_before = s.chunks_dropped;
             trainer.chunks_rejected_before = s.chunks_rejected;
+            trainer.actors_before = s.actors;
             trainer.curriculum = s.curriculum;
             trainer.rng = s.rng;
             trainer.iteration = s.iteration;
@@ -372,6 +376,7 @@ impl Trainer {
                     policy_lag: (self.version - 1).saturating_sub(oldest),
                     chunks_dropped: self.chunks_dropped_before + stats.dropped_stale,
                     chunks_rejected: self.chunks_rejected_before + stats.rejected,
+                    actors: self.actor_counts(stats),
                     collect_s,
                     update_s,
                     learner_samples_per_s: (update.samples * self.mappo.config.epochs) as f64
@@ -439,6 +444,18 @@ impl Trainer {
         );
     }
 
+    /// Each actor slot's counts over the run: earlier sessions' and this one's.
+    fn actor_counts(&self, stats: &TransportStats) -> Vec<ActorCounts> {
+        let slots = stats.actors.len().max(self.actors_before.len());
+        (0..slots)
+            .map(|k| {
+                let before = self.actors_before.get(k).copied().unwrap_or_default();
+                let now = stats.actors.get(k).map(|a| a.counts).unwrap_or_default();
+                before.plus(now)
+            })
+            .collect()
+    }
+
     fn checkpoint(&self, wall_s: f64, transport: &Transport) -> anyhow::Result<()> {
         let stats = transport.stats();
         let state = TrainerState {
@@ -456,6 +473,7 @@ impl Trainer {
             wall_s,
             chunks_dropped: self.chunks_dropped_before + stats.dropped_stale,
             chunks_rejected: self.chunks_rejected_before + stats.rejected,
+            actors: self.actor_counts(stats),
             config_toml: self.config.to_toml()?,
         };
         checkpoint::save(

@@ -63,13 +63,33 @@ pub struct TransportSettings {
     pub actor_command: ActorCommand,
 }
 
+/// What one actor slot delivered, over all its incarnations: the counts a run's metrics and
+/// checkpoints carry (docs/METRICS.md `actors`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ActorCounts {
+    /// Valid chunks received.
+    pub chunks: u64,
+    /// Chunks missing from its sequence numbers: sent by an incarnation, never received.
+    pub lost: u64,
+    /// Times its process was started again after it ended.
+    pub respawns: u64,
+}
+
+impl ActorCounts {
+    /// These counts after `later` ones (of the same slot, in a later session of the run).
+    pub fn plus(self, later: ActorCounts) -> ActorCounts {
+        ActorCounts {
+            chunks: self.chunks + later.chunks,
+            lost: self.lost + later.lost,
+            respawns: self.respawns + later.respawns,
+        }
+    }
+}
+
 /// Per-actor bookkeeping.
 #[derive(Debug, Clone, Default)]
 pub struct ActorStats {
-    /// Valid chunks received from this actor slot (all incarnations).
-    pub chunks: u64,
-    /// Times its process was spawned again after it ended.
-    pub respawns: u64,
+    pub counts: ActorCounts,
     /// The next sequence number expected from the current incarnation.
     next_sequence: u64,
     /// Incarnations in a row that ended before delivering a chunk.
@@ -172,27 +192,27 @@ impl Batch {
     }
 }
 
-/// Where iceoryx2 keeps its shared-memory files on Linux.
-const SHM_DIR: &str = "/dev/shm";
-
-/// Removes iceoryx2's global management files from `/dev/shm` when no iceoryx2 node exists on
-/// the machine, alive or dead; returns how many it removed.
+/// Removes the global management files of relform's iceoryx2 domain (`shm_schema::domain`) from
+/// `/dev/shm` when no node of the domain exists, alive or dead; returns how many it removed.
 ///
 /// iceoryx2 creates them with the first node and never removes them (they are shared by every
-/// iceoryx2 process, and deleting them under a live node would break it), so each run would
+/// node of the domain, and deleting them under a live node would break it), so each run would
 /// otherwise leave one behind. With no node listed nothing uses them, and the next node simply
 /// creates them again. Call it at start-up and after the last node of a process is gone.
 pub fn remove_idle_iceoryx2_files() -> usize {
+    let Ok(config) = shm_schema::domain::config() else {
+        return 0;
+    };
     let mut nodes = 0usize;
-    let listed = Node::<ipc::Service>::list(Config::global_config(), |_| {
+    let listed = Node::<ipc::Service>::list(config, |_| {
         nodes += 1;
         CallbackProgression::Continue
     });
     if listed.is_err() || nodes > 0 {
         return 0;
     }
-    let prefix = Config::global_config().global.prefix.to_string();
-    let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
+    let prefix = shm_schema::domain::prefix();
+    let Ok(entries) = std::fs::read_dir(shm_schema::domain::SHM_DIR) else {
         return 0;
     };
     entries
@@ -228,9 +248,7 @@ impl Transport {
         // iceoryx2 warns on every start that it runs on its default configuration; that is intended.
         iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
         remove_idle_iceoryx2_files();
-        let node = NodeBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(ipc("creating the learner node"))?;
+        let node = shm_schema::domain::create_node()?;
         // Stale resources of earlier runs that crashed.
         let cleaned = node.try_cleanup_dead_nodes();
         if cleaned.cleanups > 0 {
@@ -449,10 +467,11 @@ impl Transport {
         let mut samples = Vec::with_capacity(count);
         let mut last_progress = Instant::now();
         let mut warned = false;
+        let mut seen = 0;
         while samples.len() < count {
-            let before = samples.len();
             self.drain_into(&mut samples, count)?;
-            if samples.len() > before {
+            if samples.len() > seen {
+                seen = samples.len();
                 last_progress = Instant::now();
                 warned = false;
             }
@@ -496,6 +515,8 @@ impl Transport {
                 Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
                 Err(e) => return Err(ipc("waiting for rollouts")(e)),
             }
+            // What an actor sent before it ended is received before its resources are cleaned up.
+            self.drain_into(&mut samples, count)?;
             self.check_actors()?;
             self.serve_late_subscribers()?;
         }
@@ -545,6 +566,7 @@ impl Transport {
                     "rollout sequence jumped"
                 );
             }
+            actor.counts.lost += header.sequence.saturating_sub(actor.next_sequence);
             actor.next_sequence = header.sequence + 1;
             let lag = self.version.saturating_sub(header.policy_version);
             if lag > self.settings.max_policy_lag {
@@ -556,7 +578,7 @@ impl Transport {
                 self.stats.dropped_stale += 1;
                 continue;
             }
-            actor.chunks += 1;
+            actor.counts.chunks += 1;
             samples.push(sample);
         }
         Ok(())
@@ -618,7 +640,7 @@ impl Transport {
                 tracing::warn!(actor = k, %status, "actor ended; cleaning up and starting it again");
                 let cleaned = self.node.try_cleanup_dead_nodes();
                 tracing::info!(nodes = cleaned.cleanups, "dead actor resources cleaned up");
-                self.stats.actors[k].respawns += 1;
+                self.stats.actors[k].counts.respawns += 1;
                 self.spawn(k)?;
             }
         }

@@ -172,7 +172,7 @@ fn bench_name(kind: &str) -> String {
 }
 
 fn iceoryx2_pair(bytes: usize, actors: usize, seconds: f64) -> anyhow::Result<Line> {
-    let node = NodeBuilder::new().create::<ipc::Service>()?;
+    let node = shm_schema::domain::create_node()?;
     node.try_cleanup_dead_nodes();
     let name = bench_name("iceoryx2");
     let service = node
@@ -279,7 +279,7 @@ pub fn producer(args: &Producer) -> anyhow::Result<()> {
     let mut k = 0u8;
     match args.transport.as_str() {
         "iceoryx2" => {
-            let node = NodeBuilder::new().create::<ipc::Service>()?;
+            let node = shm_schema::domain::create_node()?;
             let service = node
                 .service_builder(&ServiceName::new(&args.name)?)
                 .publish_subscribe::<[u8]>()
@@ -343,7 +343,7 @@ fn rollout(args: &TransportBench) -> anyhow::Result<Line> {
     let mut collector = Collector::new(&settings, 1)?;
     let dims = collector.dims();
     let layout = ChunkLayout::of(&dims)?;
-    let node = NodeBuilder::new().create::<ipc::Service>()?;
+    let node = shm_schema::domain::create_node()?;
     let service = node
         .service_builder(&ServiceName::new(&bench_name("rollout"))?)
         .publish_subscribe::<[u8]>()
