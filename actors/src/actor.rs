@@ -72,7 +72,8 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
     let learner_pid = std::os::unix::process::parent_id();
     let learner_alive = move || std::os::unix::process::parent_id() == learner_pid;
 
-    // iceoryx2 warns on every start that it runs on its default configuration; that is intended.
+    // iceoryx2 warns on every start that no config file was loaded: relform builds its own in code
+    // (shm_schema::domain).
     set_log_level_from_env_or(LogLevel::Error);
     let run = settings.run_id;
     let node = shm_schema::domain::create_node()?;

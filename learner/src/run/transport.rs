@@ -245,7 +245,8 @@ pub struct Transport {
 impl Transport {
     /// Creates the run's services and spawns the actors (who then wait for the first weights).
     pub fn start(settings: TransportSettings) -> Result<Self, TransportError> {
-        // iceoryx2 warns on every start that it runs on its default configuration; that is intended.
+        // iceoryx2 warns on every start that no config file was loaded: relform builds its own in
+        // code (shm_schema::domain).
         iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
         remove_idle_iceoryx2_files();
         let node = shm_schema::domain::create_node()?;
