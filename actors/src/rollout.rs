@@ -31,7 +31,7 @@ use sim::{EpisodeStats, SimConfig, StepBuffers, VecEnv, WorldParams};
 use crate::error::{Error, Result};
 use crate::policy::{ActorCritic, HIDDEN, ValueScale, log_softmax, sample_actions, zero_state};
 
-/// The `episode` argument of `episode_seed` whose seed starts an actor's action sampling.
+/// The `episode` argument of `episode_seed` whose seed starts an environment's action sampling.
 const SAMPLING_STREAM: u64 = u64::MAX - 2;
 
 /// What one actor collects.
@@ -44,8 +44,8 @@ pub struct CollectorSettings {
     pub steps: usize,
     /// Capacity of a chunk's episode section; more finished episodes wait for the next chunk.
     pub max_episodes: usize,
-    /// The run's seed: its environments' episodes (`sim::VecEnv::part_of_run`) and, with
-    /// `first_env`, this actor's action sampling.
+    /// The run's seed: its environments' episodes (`sim::VecEnv::part_of_run`) and their action
+    /// sampling.
     pub seed: u64,
     /// This actor's first environment in the run: it steps envs `first_env..first_env + envs`,
     /// so a run's episodes are the same whatever number of actors shares them.
@@ -111,7 +111,9 @@ pub struct Collector {
     env: VecEnv,
     policy: ActorCritic,
     value_scale: ValueScale,
-    rng: Pcg64Mcg,
+    /// One action-sampling stream per environment, seeded by the run's seed and the env's
+    /// number in the run: the actions do not depend on how many actors share the envs.
+    sampling: Vec<Pcg64Mcg>,
     dims: ChunkDims,
     level: usize,
     actor_h: Tensor,
@@ -167,11 +169,11 @@ impl Collector {
             env,
             policy,
             value_scale: ValueScale::default(),
-            rng: Pcg64Mcg::seed_from_u64(episode_seed(
-                settings.seed,
-                settings.first_env,
-                SAMPLING_STREAM,
-            )),
+            sampling: (settings.first_env..settings.first_env + settings.envs)
+                .map(|env| {
+                    Pcg64Mcg::seed_from_u64(episode_seed(settings.seed, env, SAMPLING_STREAM))
+                })
+                .collect(),
             dims,
             level,
             starts: vec![true; rows],
@@ -216,7 +218,7 @@ impl Collector {
             d.shared_width as usize,
             d.envs as usize,
         );
-        let slots = d.slots as usize;
+        let (slots, width) = (d.slots as usize, d.actions as usize);
 
         // o_0: the previous chunk's o_T, or the environments' first observation.
         match &self.carry {
@@ -245,19 +247,21 @@ impl Collector {
             let shared_t = &chunk.shared_obs[t * rows * sw..(t + 1) * rows * sw];
             let (log_probs, value) = if self.distiller.is_some() {
                 let active_t = &chunk.active[t * rows..(t + 1) * rows];
-                let width = d.actions as usize;
                 let labels = &mut chunk.teacher_probs[t * rows * width..(t + 1) * rows * width];
                 self.distill_step(obs_t, active_t, rows, labels)?
             } else {
                 self.policy_step(obs_t, shared_t, rows)?
             };
-            sample_actions(
-                &log_probs,
-                d.actions as usize,
-                &mut self.rng,
-                &mut chunk.actions[t * rows..(t + 1) * rows],
-                &mut chunk.log_probs[t * rows..(t + 1) * rows],
-            );
+            for (env, rng) in self.sampling.iter_mut().enumerate() {
+                let span = t * rows + env * slots..t * rows + (env + 1) * slots;
+                sample_actions(
+                    &log_probs[env * slots * width..(env + 1) * slots * width],
+                    width,
+                    rng,
+                    &mut chunk.actions[span.clone()],
+                    &mut chunk.log_probs[span],
+                );
+            }
             chunk.values[t * rows..(t + 1) * rows].copy_from_slice(&value);
 
             let next = t + 1;

@@ -240,6 +240,9 @@ fn a_misaligned_payload_is_refused() {
     assert!(matches!(e, Error::Misaligned { .. }), "{e}");
 }
 
+/// Writes one bad element into a carved chunk.
+type Corruption = fn(&mut shm_schema::rollout_chunk::ChunkViewMut<'_>);
+
 #[test]
 fn an_element_outside_its_sections_domain_is_refused_naming_the_section_and_index() {
     let d = ChunkDims {
@@ -250,7 +253,7 @@ fn an_element_outside_its_sections_domain_is_refused_naming_the_section_and_inde
         episodes: 1,
         ..header(d)
     };
-    let corruptions: [(&str, fn(&mut shm_schema::rollout_chunk::ChunkViewMut<'_>)); 7] = [
+    let corruptions: [(&str, Corruption); 7] = [
         ("`actions`[3] = 7", |w| w.actions[3] = 7),
         ("`dones`[5] = 3", |w| w.dones[5] = 3),
         ("`active`[0] = 2", |w| w.active[0] = 2),

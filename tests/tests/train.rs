@@ -554,3 +554,58 @@ fn async_actors_keep_the_policy_lag_at_most_one() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("rollout sequence jumped"), "{err}");
 }
+
+/// A seed is one run: the same flags give the same update bit for bit, whatever order the
+/// actors' chunks arrive in; and one actor or two sharing the same environments sample the same
+/// actions in the same episodes, so their updates agree to float rounding (the actors' inference
+/// batches differ in size, and with them the last bits of the critic's values).
+#[test]
+fn a_seed_trains_the_same_update_every_time_and_with_any_number_of_actors() {
+    let dir = scratch("same-update");
+    let (scenario, _) = write_configs(&dir);
+    let training = dir.join("training.toml");
+    std::fs::write(
+        &training,
+        "[rollout]\nenvs = 16\nchunk_steps = 50\n[mappo]\nepochs = 2\n",
+    )
+    .unwrap();
+    let figures = [
+        "policy_loss",
+        "value_loss",
+        "entropy",
+        "approx_kl",
+        "popart_mean",
+    ];
+    let updates = |name: &str, actors: &str| -> Vec<Vec<f64>> {
+        let run = dir.join(name);
+        stdout_of(
+            &relform()
+                .args(["train", "--no-progress", "--seed", "3", "--actors", actors])
+                .args(["--total-env-steps", "3200", "--curriculum", "0:1M"])
+                .args(run_files(&scenario, &training, &run))
+                .output()
+                .unwrap(),
+        );
+        metrics(&run)
+            .iter()
+            .map(|m| figures.map(|k| m[k].as_f64().unwrap()).to_vec())
+            .collect()
+    };
+    let two = updates("two-actors", "2");
+    assert_eq!(two.len(), 4, "3 200 env steps of 800 per iteration");
+    assert_eq!(
+        two,
+        updates("two-actors-again", "2"),
+        "the same flags, the same run"
+    );
+    let one = updates("one-actor", "1");
+    for (iteration, (a, b)) in one.iter().zip(&two).enumerate() {
+        for ((name, x), y) in figures.iter().zip(a).zip(b) {
+            assert!(
+                (x - y).abs() <= 1e-4 * x.abs().max(1e-3),
+                "iteration {}: {name} {x} with one actor, {y} with two",
+                iteration + 1
+            );
+        }
+    }
+}

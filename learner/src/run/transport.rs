@@ -526,6 +526,11 @@ impl Transport {
             .map(|s| self.version.saturating_sub(s.user_header().policy_version))
             .max()
             .unwrap_or(0);
+        // In the actors' order, not the order they happened to arrive in: the update (its
+        // minibatches are drawn over the batch's environments in this order) is then the same
+        // on every run of a seed, and the same with one actor or several (envs are numbered
+        // over the run, actor k holding the k-th share).
+        samples.sort_by_key(|s| (s.user_header().actor_id, s.user_header().sequence));
         Ok(Batch {
             samples,
             dims: self.settings.dims,
