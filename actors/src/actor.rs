@@ -72,8 +72,7 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
     let learner_pid = std::os::unix::process::parent_id();
     let learner_alive = move || std::os::unix::process::parent_id() == learner_pid;
 
-    // iceoryx2 warns on every start that no config file was loaded: relform builds its own in code
-    // (shm_schema::domain).
+    // Only iceoryx2's errors reach the log, unless IOX2_LOG_LEVEL asks for more.
     set_log_level_from_env_or(LogLevel::Error);
     let run = settings.run_id;
     let node = shm_schema::domain::create_node()?;

@@ -245,8 +245,7 @@ pub struct Transport {
 impl Transport {
     /// Creates the run's services and spawns the actors (who then wait for the first weights).
     pub fn start(settings: TransportSettings) -> Result<Self, TransportError> {
-        // iceoryx2 warns on every start that no config file was loaded: relform builds its own in
-        // code (shm_schema::domain).
+        // Only iceoryx2's errors reach the log, unless IOX2_LOG_LEVEL asks for more.
         iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
         remove_idle_iceoryx2_files();
         let node = shm_schema::domain::create_node()?;
