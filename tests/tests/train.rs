@@ -506,11 +506,7 @@ fn ctrl_c_checkpoints_and_stops_the_actors() {
     });
     let actors = children(pid);
     assert_eq!(actors.len(), 1, "one actor process");
-    let sent = Command::new("kill")
-        .args(["-INT", &pid.to_string()])
-        .status()
-        .unwrap();
-    assert!(sent.success());
+    signal("INT", pid);
     let status = learner.wait().unwrap();
     assert!(
         status.success(),

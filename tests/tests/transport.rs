@@ -21,6 +21,15 @@ fn unique_run_id(test: u64) -> u64 {
     nanos ^ ((std::process::id() as u64) << 32) ^ (test << 56)
 }
 
+/// Kills a process as the OOM killer or `kill -9` would.
+fn sigkill(pid: u32) {
+    let status = std::process::Command::new("kill")
+        .args(["-KILL", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success(), "kill -KILL {pid}");
+}
+
 fn config() -> SimConfig {
     let mut c = SimConfig::default();
     c.scenario.level = 1;
@@ -183,11 +192,7 @@ fn a_killed_actor_is_respawned_and_only_whole_chunks_are_read() {
     drop(sut.collect(6, TIMEOUT).unwrap());
 
     let pid = sut.actor_pid(0).unwrap();
-    let status = std::process::Command::new("kill")
-        .args(["-KILL", &pid.to_string()])
-        .status()
-        .unwrap();
-    assert!(status.success());
+    sigkill(pid);
 
     // Keep collecting until the respawned actor 0 has delivered chunks again.
     let mut after_respawn = 0;
@@ -329,11 +334,7 @@ fn an_actor_killed_again_and_again_before_its_first_chunk_is_started_again_each_
     // No weights yet: the actor waits for them and delivers nothing before it is killed.
     for kill in 1..=4 {
         let pid = sut.actor_pid(0).unwrap();
-        let status = std::process::Command::new("kill")
-            .args(["-KILL", &pid.to_string()])
-            .status()
-            .unwrap();
-        assert!(status.success());
+        sigkill(pid);
         let deadline = std::time::Instant::now() + TIMEOUT;
         while sut.stats().actors[0].counts.respawns < kill {
             assert!(
