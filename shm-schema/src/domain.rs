@@ -119,17 +119,22 @@ pub fn config() -> Result<&'static Config> {
         .map_err(Clone::clone)
 }
 
+/// This user's relform objects in [`SHM_DIR`] (the names carrying [`prefix`]).
+pub fn shared_memory_objects() -> std::io::Result<Vec<PathBuf>> {
+    let prefix = prefix();
+    Ok(std::fs::read_dir(SHM_DIR)?
+        .filter_map(std::result::Result::ok)
+        .filter(|entry| entry.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|entry| entry.path())
+        .collect())
+}
+
 /// Closes every object of this user's prefix in [`SHM_DIR`] to other users; refuses one that
 /// another user owns.
 pub fn secure_shared_memory() -> Result<()> {
-    let shm = StdPath::new(SHM_DIR);
-    let prefix = prefix();
-    let entries = std::fs::read_dir(shm).map_err(|e| domain_error(shm, format!("{e}")))?;
-    for entry in entries.filter_map(std::result::Result::ok) {
-        if !entry.file_name().to_string_lossy().starts_with(&prefix) {
-            continue;
-        }
-        let path = entry.path();
+    let objects =
+        shared_memory_objects().map_err(|e| domain_error(StdPath::new(SHM_DIR), format!("{e}")))?;
+    for path in objects {
         // An object removed since the listing is no concern.
         let Ok(meta) = std::fs::symlink_metadata(&path) else {
             continue;

@@ -211,17 +211,13 @@ pub fn remove_idle_iceoryx2_files() -> usize {
     if listed.is_err() || nodes > 0 {
         return 0;
     }
-    let prefix = shm_schema::domain::prefix();
-    let Ok(entries) = std::fs::read_dir(shm_schema::domain::SHM_DIR) else {
+    let Ok(objects) = shm_schema::domain::shared_memory_objects() else {
         return 0;
     };
-    entries
-        .filter_map(Result::ok)
-        .filter(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            name.starts_with(&prefix) && name.ends_with(".global_mgmt")
-        })
-        .filter(|e| std::fs::remove_file(e.path()).is_ok())
+    objects
+        .iter()
+        .filter(|path| path.to_string_lossy().ends_with(".global_mgmt"))
+        .filter(|path| std::fs::remove_file(path).is_ok())
         .count()
 }
 
