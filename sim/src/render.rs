@@ -207,6 +207,22 @@ pub fn save_frame(world: &World, path: &Path) -> Result<()> {
     }
 }
 
+/// The current frame of `world` as RGB pixels, row-major, [`FRAME_SIZE`] (height, width, 3).
+pub fn frame_rgb(world: &World) -> Result<Vec<u8>> {
+    let (w, h) = FRAME_SIZE;
+    let mut pixels = vec![0; (w * h * 3) as usize];
+    let fail = |message: String| Error::Render {
+        path: PathBuf::from("<RGB frame>"),
+        message,
+    };
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, FRAME_SIZE).into_drawing_area();
+        draw(&root, world).map_err(fail)?;
+        root.present().map_err(|x| fail(x.to_string()))?;
+    }
+    Ok(pixels)
+}
+
 /// An animated GIF, one frame per [`GifRecorder::add_frame`].
 pub struct GifRecorder {
     root: DrawingArea<BitMapBackend<'static>, Shift>,
@@ -235,5 +251,25 @@ impl GifRecorder {
         };
         draw(&self.root, world).map_err(fail)?;
         self.root.present().map_err(|x| fail(x.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::WorldParams;
+    use std::sync::Arc;
+
+    #[test]
+    fn an_rgb_frame_shows_the_background_and_every_agents_colour() {
+        let params = Arc::new(WorldParams::new(crate::SimConfig::default()).unwrap());
+        let world = World::new(params, 2, 3).unwrap();
+        let pixels = frame_rgb(&world).unwrap();
+        assert_eq!(pixels.len(), (FRAME_SIZE.0 * FRAME_SIZE.1 * 3) as usize);
+        let rgb = |c: RGBColor| [c.0, c.1, c.2];
+        let count = |colour: [u8; 3]| pixels.chunks_exact(3).filter(|p| *p == colour).count();
+        assert_eq!(&pixels[..3], &rgb(BACKGROUND), "the top-left corner is background");
+        assert!(count(rgb(AGENT)) > 4 * 20, "four agents' bodies are drawn");
+        assert!(count(rgb(GOAL)) > 0, "the destination, or the arrow toward it");
     }
 }

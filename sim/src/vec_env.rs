@@ -14,10 +14,12 @@
 //!
 //! Actions are one `u32` per env and slot (absent slots are ignored). An env whose episode ends
 //! is reset at once with the next seed of its sequence: the step's rewards and done flag belong
-//! to the finished episode, its observations to the new one. The shared observation of the
-//! final state of an episode the time limit cut stays readable until the next step
-//! ([`VecEnv::truncated_shared_obs`]): its value is what the cut episode would still have
-//! earned. Statistics of finished episodes are collected by [`VecEnv::drain_finished`].
+//! to the finished episode, its observations to the new one. The observations of the final
+//! state of an episode the time limit cut stay readable until the next step
+//! ([`VecEnv::truncated_shared_obs`], [`VecEnv::truncated_obs`]): its value is what the cut
+//! episode would still have earned. So do the step's rewards by component
+//! ([`VecEnv::reward_parts`]). Statistics of finished episodes are collected by
+//! [`VecEnv::drain_finished`].
 //!
 //! Env e's k-th episode uses seed `episode_seed(seed, e, k)`, and each env owns its generator,
 //! so results do not depend on the number of threads. A run's actors each step a slice of the
@@ -38,6 +40,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::observation::ObsLayout;
+use crate::reward::RewardParts;
 use crate::stats::EpisodeStats;
 use crate::world::{StepOutcome, World, WorldParams};
 
@@ -76,8 +79,12 @@ pub struct VecEnv {
     /// Each env's staggered first-episode cut, while its first episode runs.
     first_cut: Vec<Option<u32>>,
     finished: Vec<Vec<EpisodeStats>>,
-    /// The shared observations of the last step's truncated episodes' final states.
+    /// The observations and shared observations of the last step's truncated episodes' final
+    /// states.
+    truncated_obs: Vec<f32>,
     truncated_shared_obs: Vec<f32>,
+    /// Every slot's reward of the last step, by component (default for absent slots).
+    reward_parts: Vec<RewardParts>,
     seed: u64,
     pool: Option<rayon::ThreadPool>,
 }
@@ -167,11 +174,11 @@ impl VecEnv {
             None
         };
         let envs = run_index.len();
+        let rows = envs * params.layout.slots();
         Ok(VecEnv {
-            truncated_shared_obs: vec![
-                0.0;
-                envs * params.layout.slots() * params.layout.shared_width()
-            ],
+            truncated_obs: vec![0.0; rows * params.layout.width()],
+            truncated_shared_obs: vec![0.0; rows * params.layout.shared_width()],
+            reward_parts: vec![RewardParts::default(); rows],
             params,
             worlds,
             run_index,
@@ -248,7 +255,9 @@ impl VecEnv {
                 episodes_started: &mut self.episodes_started,
                 first_cut: &mut self.first_cut,
                 finished: &mut self.finished,
+                truncated_obs: &mut self.truncated_obs,
                 truncated_shared_obs: &mut self.truncated_shared_obs,
+                reward_parts: &mut self.reward_parts,
             },
             actions,
             out,
@@ -269,9 +278,39 @@ impl VecEnv {
         &self.truncated_shared_obs
     }
 
+    /// The observations (`obs`'s layout) of the same final states.
+    pub fn truncated_obs(&self) -> &[f32] {
+        &self.truncated_obs
+    }
+
+    /// Every slot's reward of the last step by component, one per row (`rewards`' layout): those
+    /// of the finished episode in an env that was just reset; default for absent slots.
+    pub fn reward_parts(&self) -> &[RewardParts] {
+        &self.reward_parts
+    }
+
     /// Statistics of the episodes that finished since the last call, in env order.
     pub fn drain_finished(&mut self) -> impl Iterator<Item = EpisodeStats> + '_ {
-        self.finished.iter_mut().flat_map(|f| f.drain(..))
+        self.drain_finished_by_env().map(|(_, stats)| stats)
+    }
+
+    /// The same, each with the index of its env in this `VecEnv`.
+    pub fn drain_finished_by_env(&mut self) -> impl Iterator<Item = (usize, EpisodeStats)> + '_ {
+        self.finished
+            .iter_mut()
+            .enumerate()
+            .flat_map(|(e, f)| f.drain(..).map(move |stats| (e, stats)))
+    }
+
+    /// Abandons every env's episode (unreported) and starts its next one of the sequence; the
+    /// new observations are read with [`VecEnv::observe`].
+    pub fn restart(&mut self) {
+        let envs = self.worlds.iter_mut().zip(&self.run_index);
+        for ((world, &e), started) in envs.zip(&mut self.episodes_started) {
+            world.reset(episode_seed(self.seed, e, *started));
+            *started += 1;
+        }
+        self.first_cut.fill(None);
     }
 
     fn check(&self, actions: Option<&[u32]>, out: &StepBuffers<'_>) -> Result<()> {
@@ -311,7 +350,9 @@ struct EnvState<'a> {
     episodes_started: &'a mut [u64],
     first_cut: &'a mut [Option<u32>],
     finished: &'a mut [Vec<EpisodeStats>],
+    truncated_obs: &'a mut [f32],
     truncated_shared_obs: &'a mut [f32],
+    reward_parts: &'a mut [RewardParts],
 }
 
 /// One env's part of a step: its world and episode bookkeeping, its actions, and its rows of the
@@ -322,7 +363,9 @@ struct EnvStep<'a> {
     episodes_started: &'a mut u64,
     first_cut: &'a mut Option<u32>,
     finished: &'a mut Vec<EpisodeStats>,
+    truncated_obs: &'a mut [f32],
     truncated_shared_obs: &'a mut [f32],
+    reward_parts: &'a mut [RewardParts],
     actions: &'a [u32],
     obs: &'a mut [f32],
     shared_obs: &'a mut [f32],
@@ -333,7 +376,7 @@ struct EnvStep<'a> {
 
 impl EnvStep<'_> {
     /// Steps the env and writes its rows; an episode that ended is recorded (unless it was a
-    /// staggered warm-up), a truncated one's final shared observation kept, and the env's next
+    /// staggered warm-up), a truncated one's final observations kept, and the env's next
     /// episode of the run seeded `seed` begins.
     fn step(self, seed: u64) -> Result<()> {
         let world = self.world;
@@ -345,13 +388,16 @@ impl EnvStep<'_> {
             outcome = StepOutcome::Truncated;
         }
         world.learning_rewards(self.rewards);
+        for (i, parts) in self.reward_parts.iter_mut().enumerate() {
+            *parts = if i < n { world.reward(i) } else { RewardParts::default() };
+        }
         *self.done = match outcome {
             StepOutcome::Running => Done::Running,
             StepOutcome::Terminated => Done::Terminated,
             StepOutcome::Truncated => Done::Truncated,
         } as u8;
         if outcome == StepOutcome::Truncated {
-            world.observe(self.obs, self.truncated_shared_obs, self.active);
+            world.observe(self.truncated_obs, self.truncated_shared_obs, self.active);
         }
         if outcome != StepOutcome::Running {
             if !warm_up {
@@ -381,7 +427,11 @@ fn env_steps<'a>(
         state.episodes_started.par_iter_mut(),
         state.first_cut.par_iter_mut(),
         state.finished.par_iter_mut(),
-        state.truncated_shared_obs.par_chunks_mut(slots * sw),
+        (
+            state.truncated_obs.par_chunks_mut(slots * w),
+            state.truncated_shared_obs.par_chunks_mut(slots * sw),
+        ),
+        state.reward_parts.par_chunks_mut(slots),
     );
     let rows = (
         actions.par_chunks(slots),
@@ -395,7 +445,15 @@ fn env_steps<'a>(
         .into_par_iter()
         .map(
             |(
-                (world, &run_index, episodes_started, first_cut, finished, truncated_shared_obs),
+                (
+                    world,
+                    &run_index,
+                    episodes_started,
+                    first_cut,
+                    finished,
+                    (truncated_obs, truncated_shared_obs),
+                    reward_parts,
+                ),
                 (actions, obs, shared_obs, rewards, active, done),
             )| EnvStep {
                 run_index,
@@ -403,7 +461,9 @@ fn env_steps<'a>(
                 episodes_started,
                 first_cut,
                 finished,
+                truncated_obs,
                 truncated_shared_obs,
+                reward_parts,
                 actions,
                 obs,
                 shared_obs,

@@ -73,7 +73,34 @@ fn a_truncated_episodes_final_state_stays_readable_after_the_reset() {
     assert_eq!(a.dones, [Done::Truncated as u8; 2]);
     assert_eq!(b.dones, [Done::Running as u8; 2]);
     assert_eq!(cut.truncated_shared_obs(), &b.shared[..]);
+    assert_eq!(cut.truncated_obs(), &b.obs[..]);
     assert_ne!(a.shared, b.shared, "the cut env shows its next episode");
+    // The step's rewards by component belong to the finished episode, as its rewards do.
+    assert_eq!(cut.reward_parts(), runs_on.reward_parts());
+    let totals: Vec<f32> = cut.reward_parts().iter().map(|p| p.total).collect();
+    let team_mean = |env: usize| totals[env * 4..(env + 1) * 4].iter().sum::<f32>() / 4.0;
+    for (row, &r) in a.rewards.iter().enumerate() {
+        assert!((r - team_mean(row / 4)).abs() < 1e-6, "row {row}: {r}");
+    }
+}
+
+#[test]
+fn a_restart_begins_each_envs_next_episode_and_reports_none() {
+    // Restarting after 2 steps gives the observations a fresh env shows after its first
+    // episode ends (episode 1 of each env's sequence), and no statistics.
+    let mut restarted = VecEnv::new(params(with_length(50)), 3, 0, 5, 1).unwrap();
+    let mut a = Buffers::for_env(&mut restarted);
+    a.step(&mut restarted);
+    a.step(&mut restarted);
+    restarted.restart();
+    restarted.observe(a.out()).unwrap();
+    let mut ends = VecEnv::new(params(with_length(1)), 3, 0, 5, 1).unwrap();
+    let mut b = Buffers::for_env(&mut ends);
+    b.step(&mut ends);
+    assert_eq!(a.obs, b.obs);
+    assert_eq!(restarted.drain_finished().count(), 0);
+    let by_env: Vec<usize> = ends.drain_finished_by_env().map(|(e, _)| e).collect();
+    assert_eq!(by_env, [0, 1, 2]);
 }
 
 #[test]
