@@ -633,6 +633,17 @@ pub fn sample_actions(
     }
 }
 
+/// The index of the largest of `xs` (the first of equals): the most probable action of a row
+/// of log-probabilities.
+pub fn argmax(xs: &[f32]) -> usize {
+    xs.iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |best, (k, &x)| {
+            if x > best.1 { (k, x) } else { best }
+        })
+        .0
+}
+
 /// Zeros of shape (rows, HIDDEN), the state at an episode start.
 pub fn zero_state(rows: usize, device: &Device) -> candle_core::Result<Tensor> {
     Tensor::zeros((rows, HIDDEN), DType::F32, device)

@@ -17,7 +17,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use sim::{Controller, World};
 
-use crate::policy::{ActorCritic, log_softmax, sample_actions, zero_state};
+use crate::policy::{ActorCritic, argmax, log_softmax, sample_actions, zero_state};
 
 /// The sampling seed of agent slot `slot` for a run seeded `seed` (an odd-constant offset per
 /// slot, so the slots' streams differ).
@@ -122,13 +122,4 @@ impl Controller for PolicyController {
         actions.copy_from_slice(&decided[..world.agents()]);
         Ok(())
     }
-}
-
-fn argmax(xs: &[f32]) -> usize {
-    xs.iter()
-        .enumerate()
-        .fold((0, f32::NEG_INFINITY), |best, (k, &x)| {
-            if x > best.1 { (k, x) } else { best }
-        })
-        .0
 }

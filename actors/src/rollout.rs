@@ -4,9 +4,10 @@
 //! the loaned shared-memory sample itself: `VecEnv::step` writes observations, rewards, dones and
 //! masks straight into the chunk's slices, and the policy writes actions, log-probs and values
 //! beside them — and, after a step whose time limit cut an episode, the critic's value of that
-//! episode's final state (`truncation_values`), from `VecEnv::truncated_shared_obs`. The only copies are the GRU states at the chunk start and the one observation
-//! that ends a chunk and starts the next (o_T of chunk k is o_0 of chunk k + 1), both a
-//! 1/(T + 1) fraction of the chunk or less. The same code runs in-process for tests, so a chunk
+//! episode's final state (`truncation_values`), from `VecEnv::final_shared_obs`. The only
+//! copies are the GRU states at the chunk start and the one observation that ends a chunk and
+//! starts the next (o_T of chunk k is o_0 of chunk k + 1), both a 1/(T + 1) fraction of the
+//! chunk or less. The same code runs in-process for tests, so a chunk
 //! that crossed shared memory can be compared with one made here.
 //!
 //! **Distillation** (paper §III-B; [`DistillSettings`]): the collector also runs trained
@@ -285,7 +286,7 @@ impl Collector {
             let dones = &chunk.dones[t * e..(t + 1) * e];
             if self.distiller.is_none() && dones.contains(&(Done::Truncated as u8)) {
                 let mut values = vec![0.0; rows];
-                self.bootstrap(self.env.truncated_shared_obs(), rows, &mut values)?;
+                self.bootstrap(self.env.final_shared_obs(), rows, &mut values)?;
                 for (env, _) in dones
                     .iter()
                     .enumerate()

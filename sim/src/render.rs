@@ -268,8 +268,15 @@ mod tests {
         assert_eq!(pixels.len(), (FRAME_SIZE.0 * FRAME_SIZE.1 * 3) as usize);
         let rgb = |c: RGBColor| [c.0, c.1, c.2];
         let count = |colour: [u8; 3]| pixels.chunks_exact(3).filter(|p| *p == colour).count();
-        assert_eq!(&pixels[..3], &rgb(BACKGROUND), "the top-left corner is background");
+        assert_eq!(
+            &pixels[..3],
+            &rgb(BACKGROUND),
+            "the top-left corner is background"
+        );
         assert!(count(rgb(AGENT)) > 4 * 20, "four agents' bodies are drawn");
-        assert!(count(rgb(GOAL)) > 0, "the destination, or the arrow toward it");
+        assert!(
+            count(rgb(GOAL)) > 0,
+            "the destination, or the arrow toward it"
+        );
     }
 }

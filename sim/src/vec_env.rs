@@ -14,11 +14,10 @@
 //!
 //! Actions are one `u32` per env and slot (absent slots are ignored). An env whose episode ends
 //! is reset at once with the next seed of its sequence: the step's rewards and done flag belong
-//! to the finished episode, its observations to the new one. The observations of the final
-//! state of an episode the time limit cut stay readable until the next step
-//! ([`VecEnv::truncated_shared_obs`], [`VecEnv::truncated_obs`]): its value is what the cut
-//! episode would still have earned. So do the step's rewards by component
-//! ([`VecEnv::reward_parts`]). Statistics of finished episodes are collected by
+//! to the finished episode, its observations to the new one. The observations of an ended
+//! episode's final state stay readable until the next step ([`VecEnv::final_shared_obs`],
+//! [`VecEnv::final_obs`]): where the time limit cut the episode, their value is what it would
+//! still have earned. So do the step's rewards by component ([`VecEnv::reward_parts`]). Statistics of finished episodes are collected by
 //! [`VecEnv::drain_finished`].
 //!
 //! Env e's k-th episode uses seed `episode_seed(seed, e, k)`, and each env owns its generator,
@@ -79,10 +78,10 @@ pub struct VecEnv {
     /// Each env's staggered first-episode cut, while its first episode runs.
     first_cut: Vec<Option<u32>>,
     finished: Vec<Vec<EpisodeStats>>,
-    /// The observations and shared observations of the last step's truncated episodes' final
+    /// The observations and shared observations of the last step's ended episodes' final
     /// states.
-    truncated_obs: Vec<f32>,
-    truncated_shared_obs: Vec<f32>,
+    final_obs: Vec<f32>,
+    final_shared_obs: Vec<f32>,
     /// Every slot's reward of the last step, by component (default for absent slots).
     reward_parts: Vec<RewardParts>,
     seed: u64,
@@ -176,8 +175,8 @@ impl VecEnv {
         let envs = run_index.len();
         let rows = envs * params.layout.slots();
         Ok(VecEnv {
-            truncated_obs: vec![0.0; rows * params.layout.width()],
-            truncated_shared_obs: vec![0.0; rows * params.layout.shared_width()],
+            final_obs: vec![0.0; rows * params.layout.width()],
+            final_shared_obs: vec![0.0; rows * params.layout.shared_width()],
             reward_parts: vec![RewardParts::default(); rows],
             params,
             worlds,
@@ -255,8 +254,8 @@ impl VecEnv {
                 episodes_started: &mut self.episodes_started,
                 first_cut: &mut self.first_cut,
                 finished: &mut self.finished,
-                truncated_obs: &mut self.truncated_obs,
-                truncated_shared_obs: &mut self.truncated_shared_obs,
+                final_obs: &mut self.final_obs,
+                final_shared_obs: &mut self.final_shared_obs,
                 reward_parts: &mut self.reward_parts,
             },
             actions,
@@ -272,15 +271,15 @@ impl VecEnv {
     }
 
     /// The shared observations (`shared_obs`'s layout) of the final states of the episodes that
-    /// the last step truncated: valid in the rows of the envs whose done is
-    /// [`Done::Truncated`], stale elsewhere.
-    pub fn truncated_shared_obs(&self) -> &[f32] {
-        &self.truncated_shared_obs
+    /// the last step ended: valid in the rows of the envs whose done is not [`Done::Running`],
+    /// stale elsewhere.
+    pub fn final_shared_obs(&self) -> &[f32] {
+        &self.final_shared_obs
     }
 
     /// The observations (`obs`'s layout) of the same final states.
-    pub fn truncated_obs(&self) -> &[f32] {
-        &self.truncated_obs
+    pub fn final_obs(&self) -> &[f32] {
+        &self.final_obs
     }
 
     /// Every slot's reward of the last step by component, one per row (`rewards`' layout): those
@@ -350,8 +349,8 @@ struct EnvState<'a> {
     episodes_started: &'a mut [u64],
     first_cut: &'a mut [Option<u32>],
     finished: &'a mut [Vec<EpisodeStats>],
-    truncated_obs: &'a mut [f32],
-    truncated_shared_obs: &'a mut [f32],
+    final_obs: &'a mut [f32],
+    final_shared_obs: &'a mut [f32],
     reward_parts: &'a mut [RewardParts],
 }
 
@@ -363,8 +362,8 @@ struct EnvStep<'a> {
     episodes_started: &'a mut u64,
     first_cut: &'a mut Option<u32>,
     finished: &'a mut Vec<EpisodeStats>,
-    truncated_obs: &'a mut [f32],
-    truncated_shared_obs: &'a mut [f32],
+    final_obs: &'a mut [f32],
+    final_shared_obs: &'a mut [f32],
     reward_parts: &'a mut [RewardParts],
     actions: &'a [u32],
     obs: &'a mut [f32],
@@ -376,7 +375,7 @@ struct EnvStep<'a> {
 
 impl EnvStep<'_> {
     /// Steps the env and writes its rows; an episode that ended is recorded (unless it was a
-    /// staggered warm-up), a truncated one's final observations kept, and the env's next
+    /// staggered warm-up), its final observations kept, and the env's next
     /// episode of the run seeded `seed` begins.
     fn step(self, seed: u64) -> Result<()> {
         let world = self.world;
@@ -389,17 +388,19 @@ impl EnvStep<'_> {
         }
         world.learning_rewards(self.rewards);
         for (i, parts) in self.reward_parts.iter_mut().enumerate() {
-            *parts = if i < n { world.reward(i) } else { RewardParts::default() };
+            *parts = if i < n {
+                world.reward(i)
+            } else {
+                RewardParts::default()
+            };
         }
         *self.done = match outcome {
             StepOutcome::Running => Done::Running,
             StepOutcome::Terminated => Done::Terminated,
             StepOutcome::Truncated => Done::Truncated,
         } as u8;
-        if outcome == StepOutcome::Truncated {
-            world.observe(self.truncated_obs, self.truncated_shared_obs, self.active);
-        }
         if outcome != StepOutcome::Running {
+            world.observe(self.final_obs, self.final_shared_obs, self.active);
             if !warm_up {
                 self.finished.push(world.episode_stats());
             }
@@ -428,8 +429,8 @@ fn env_steps<'a>(
         state.first_cut.par_iter_mut(),
         state.finished.par_iter_mut(),
         (
-            state.truncated_obs.par_chunks_mut(slots * w),
-            state.truncated_shared_obs.par_chunks_mut(slots * sw),
+            state.final_obs.par_chunks_mut(slots * w),
+            state.final_shared_obs.par_chunks_mut(slots * sw),
         ),
         state.reward_parts.par_chunks_mut(slots),
     );
@@ -451,7 +452,7 @@ fn env_steps<'a>(
                     episodes_started,
                     first_cut,
                     finished,
-                    (truncated_obs, truncated_shared_obs),
+                    (final_obs, final_shared_obs),
                     reward_parts,
                 ),
                 (actions, obs, shared_obs, rewards, active, done),
@@ -461,8 +462,8 @@ fn env_steps<'a>(
                 episodes_started,
                 first_cut,
                 finished,
-                truncated_obs,
-                truncated_shared_obs,
+                final_obs,
+                final_shared_obs,
                 reward_parts,
                 actions,
                 obs,

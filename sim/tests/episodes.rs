@@ -72,8 +72,8 @@ fn a_truncated_episodes_final_state_stays_readable_after_the_reset() {
     }
     assert_eq!(a.dones, [Done::Truncated as u8; 2]);
     assert_eq!(b.dones, [Done::Running as u8; 2]);
-    assert_eq!(cut.truncated_shared_obs(), &b.shared[..]);
-    assert_eq!(cut.truncated_obs(), &b.obs[..]);
+    assert_eq!(cut.final_shared_obs(), &b.shared[..]);
+    assert_eq!(cut.final_obs(), &b.obs[..]);
     assert_ne!(a.shared, b.shared, "the cut env shows its next episode");
     // The step's rewards by component belong to the finished episode, as its rewards do.
     assert_eq!(cut.reward_parts(), runs_on.reward_parts());

@@ -47,6 +47,7 @@ use crate::run::launch::{
 use crate::run::lock::RunDirLock;
 use crate::run::metrics::EpisodeMetrics;
 use crate::run::scenario::load_config;
+use crate::run::tensorboard::EventWriter;
 use crate::run::transport::{Transport, TransportError};
 
 /// The metrics file of a distillation run.
@@ -333,6 +334,7 @@ impl Distillation {
             std::fs::File::create(&metrics_path)
                 .with_context(|| format!("creating {}", metrics_path.display()))?,
         );
+        let mut events = EventWriter::create::<DistillMetrics>(&run_dir, &[])?;
         let r = self.config.rollout.clone();
         let per_iteration = r.env_steps_per_iteration();
         let teacher_agents: Vec<usize> = self.teachers.iter().map(|t| t.agents).collect();
@@ -397,6 +399,7 @@ impl Distillation {
                 serde_json::to_writer(&mut metrics, &line)?;
                 metrics.write_all(b"\n")?;
                 metrics.flush()?;
+                events.append(&line, env_steps)?;
                 if self.session.show_progress {
                     eprintln!(
                         "iteration {iteration}: {episodes_total} episodes, KL {:.4} {:?}, E/G {}",

@@ -1,5 +1,6 @@
 //! Training metrics: one JSON object per iteration in `RUN_DIR/metrics.jsonl`, with the fixed
-//! names documented in `docs/METRICS.md`.
+//! names documented in `docs/METRICS.md`, and the same numbers as TensorBoard scalars
+//! ([`crate::run::tensorboard`]).
 
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -8,6 +9,7 @@ use std::path::Path;
 use shm_schema::rollout_chunk::EpisodeRecord;
 
 use crate::algo::mappo::UpdateTiming;
+use crate::run::tensorboard::EventWriter;
 use crate::run::transport::ActorCounts;
 
 /// Means over the episodes that finished in one iteration (all `None` when none did).
@@ -97,18 +99,20 @@ pub struct IterationMetrics {
     pub timing: UpdateTiming,
 }
 
-/// Appends lines to a run's metrics file.
+/// Appends lines to a run's metrics file, and their scalars to the run's event file.
 pub struct MetricsWriter {
     file: std::io::BufWriter<std::fs::File>,
+    events: EventWriter,
 }
 
 impl MetricsWriter {
     /// Opens `path` for appending, first dropping every line after iteration `keep_through`
     /// (those of an interrupted run past its last checkpoint, which the resumed run redoes). The
     /// shortened file replaces the old one atomically; a line that does not parse (the torn last
-    /// line of a killed run) is dropped and counted in the log.
+    /// line of a killed run) is dropped and counted in the log. The event file beside it is
+    /// written anew from the kept lines.
     pub fn open(path: &Path, keep_through: u64) -> anyhow::Result<Self> {
-        let (mut kept, mut unreadable) = (Vec::new(), Vec::new());
+        let (mut kept, mut kept_lines, mut unreadable) = (Vec::new(), Vec::new(), Vec::new());
         if let Ok(bytes) = std::fs::read(path) {
             for (k, line) in bytes.split(|&b| b == b'\n').enumerate() {
                 if line.iter().all(u8::is_ascii_whitespace) {
@@ -118,6 +122,8 @@ impl MetricsWriter {
                     Ok(m) if m.iteration <= keep_through => {
                         kept.extend_from_slice(line);
                         kept.push(b'\n');
+                        let (steps, wall) = (m.env_steps, m.wall_s);
+                        kept_lines.push((m, steps, wall));
                     }
                     Ok(_) => {}
                     Err(_) => unreadable.push(k + 1),
@@ -133,8 +139,10 @@ impl MetricsWriter {
         }
         crate::run::checkpoint::write_atomically(path, &kept)?;
         let file = std::fs::OpenOptions::new().append(true).open(path)?;
+        let run_dir = path.parent().unwrap_or(Path::new("."));
         Ok(MetricsWriter {
             file: std::io::BufWriter::new(file),
+            events: EventWriter::create(run_dir, &kept_lines)?,
         })
     }
 
@@ -142,7 +150,7 @@ impl MetricsWriter {
         serde_json::to_writer(&mut self.file, m)?;
         self.file.write_all(b"\n")?;
         self.file.flush()?;
-        Ok(())
+        self.events.append(m, m.env_steps)
     }
 }
 

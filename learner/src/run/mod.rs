@@ -2,8 +2,8 @@
 //!
 //! [`train`] and [`distill`] are the two learning loops; both start their actor processes and
 //! the receiving [`transport`] through [`launch`], hold their run directory with [`lock`], and
-//! record the run in [`config`] (the resolved configuration, `config.toml`), [`metrics`] and
-//! [`checkpoint`]. [`evaluate`] drives trained
+//! record the run in [`config`] (the resolved configuration, `config.toml`), [`metrics`] (and
+//! its TensorBoard copy, [`tensorboard`]) and [`checkpoint`]. [`evaluate`] drives trained
 //! policies and the baselines on seeded episodes (and renders one), [`simulate`] runs the world
 //! under a controller, [`scenario`] loads the scenario a command names, [`plot`] draws a run's
 //! curves, [`drive`] runs one real vehicle's policy, and [`bench`] measures throughput.
@@ -20,5 +20,6 @@ pub mod metrics;
 pub mod plot;
 pub mod scenario;
 pub mod simulate;
+pub mod tensorboard;
 pub mod train;
 pub mod transport;
