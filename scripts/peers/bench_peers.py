@@ -1,5 +1,7 @@
 """Times the Python multi-agent simulators a relform user would otherwise pick, on this machine,
-and relform's `bench sim` at the same work, in one run; prints JSON lines and a Markdown table.
+and relform at the same work — its `bench sim` (Rust alone) and its Python package
+(`relform.VecEnv`, what a Python user sees, call overhead included) — in one run; prints JSON
+lines and Markdown tables.
 
 Run by scripts/bench-peers.sh inside a throwaway virtualenv. Each measurement runs in its own
 process (so thread settings and JIT caches do not leak between them) pinned to the cores it may
@@ -96,9 +98,32 @@ def jaxmarl_simple_spread(envs):
     return {"envs": envs, "threads": 1, "env_steps_per_s": timed(step)}
 
 
+def relform_python(envs, threads, rays, level):
+    """relform.VecEnv at `relform bench sim`'s work: 4 agents, `rays` lidar rays, agent i bound
+    to slot i, actions drawn before timing."""
+    import numpy as np
+    import relform
+
+    config = {"agents": 4, "lidar": {"rays": rays}, "formation": {"optimal_assignment": False}}
+    env = relform.VecEnv(config=config, num_envs=envs, seed=0, threads=threads, level=level)
+    env.reset()
+    rng = np.random.default_rng(1)
+    actions = [rng.integers(0, env.num_actions, (envs, env.slots)) for _ in range(64)]
+    k = [0]
+
+    def step():
+        env.step(actions[k[0] % 64])
+        k[0] += 1
+        return envs
+
+    return {"envs": envs, "threads": threads, "rays": rays, "level": level, "env_steps_per_s": timed(step)}
+
+
 def one(spec):
     name, envs, threads = spec["peer"], spec.get("envs"), spec.get("threads", 1)
-    if name == "mpe2_simple_spread":
+    if name == "relform_python":
+        out = relform_python(envs, threads, spec["rays"], spec["level"])
+    elif name == "mpe2_simple_spread":
         out = mpe2_simple_spread()
     elif name == "vmas_navigation":
         out = vmas_navigation(envs, threads)
@@ -125,6 +150,20 @@ RELFORM = [
     ("12 rays, no obstacles (VMAS navigation's work)", "vmas_navigation", ["--rays", "12", "--level", "0", "--envs", "1024,4096", "--threads", "1,2"]),
     ("paper defaults: 60 rays, level 3", "vmas_navigation", ["--rays", "60", "--level", "3", "--envs", "1024,4096", "--threads", "1,2"]),
     ("no lidar, no obstacles (JaxMARL's work)", "jaxmarl_simple_spread", ["--rays", "0", "--level", "0", "--envs", "1024", "--threads", "1"]),
+]
+
+
+# relform's Python package at the same work as the rows of RELFORM (labels shared).
+RELFORM_PYTHON = [
+    (label, peer, {"rays": rays, "level": level, "envs": envs, "threads": threads})
+    for label, peer, rays, level, envs_list, threads_list in [
+        ("no lidar, 1 env, 1 thread (mpe2's work)", "mpe2_simple_spread", 0, 0, [1], [1]),
+        ("12 rays, no obstacles (VMAS navigation's work)", "vmas_navigation", 12, 0, [1024, 4096], [1, 2]),
+        ("paper defaults: 60 rays, level 3", "vmas_navigation", 60, 3, [1024, 4096], [1, 2]),
+        ("no lidar, no obstacles (JaxMARL's work)", "jaxmarl_simple_spread", 0, 0, [1024], [1]),
+    ]
+    for threads in threads_list
+    for envs in envs_list
 ]
 
 
@@ -166,6 +205,12 @@ def main():
             line = {"relform": label, "compared_with": peer, **line}
             print(json.dumps(line), flush=True)
             ours.append(line)
+    from_python = []
+    for label, peer, spec in RELFORM_PYTHON:
+        for line in run_peer({"peer": "relform_python", **spec}):
+            line = {"relform_python": label, "compared_with": peer, **line}
+            print(json.dumps(line), flush=True)
+            from_python.append(line)
 
     def peer_figure(name, envs, threads):
         for p in peers:
@@ -173,20 +218,36 @@ def main():
                 return p["env_steps_per_s"]
         return None
 
+    def compared(o):
+        name = o["compared_with"]
+        if name == "mpe2_simple_spread":
+            return name, peer_figure(name, None, 1)
+        if name == "vmas_navigation":
+            return name, peer_figure(name, o["envs"], o["threads"])
+        return name, peer_figure(name, o["envs"], 1)
+
+    def rust_figure(label, envs, threads):
+        for o in ours:
+            if o["relform"] == label and o["envs"] == envs and o["threads"] == threads:
+                return o["env_steps_per_s"]
+        return None
+
+    ratio = lambda x, ref: f"{x / ref:.1f}x" if ref else "n/a"
+    figure = lambda x: f"{x:,.0f}" if x else "n/a"
     print()
     print("| relform work | envs | threads | relform env-steps/s | peer | peer env-steps/s | ratio |")
     print("|---|---:|---:|---:|---|---:|---:|")
     for o in ours:
-        name = o["compared_with"]
-        if name == "mpe2_simple_spread":
-            ref = peer_figure(name, None, 1)
-        elif name == "vmas_navigation":
-            ref = peer_figure(name, o["envs"], o["threads"])
-        else:
-            ref = peer_figure(name, o["envs"], 1)
-        ratio = f"{o['env_steps_per_s'] / ref:.1f}x" if ref else "n/a"
-        ref_s = f"{ref:,.0f}" if ref else "n/a"
-        print(f"| {o['relform']} | {o['envs']} | {o['threads']} | {o['env_steps_per_s']:,.0f} | {name} | {ref_s} | {ratio} |")
+        name, ref = compared(o)
+        print(f"| {o['relform']} | {o['envs']} | {o['threads']} | {o['env_steps_per_s']:,.0f} | {name} | {figure(ref)} | {ratio(o['env_steps_per_s'], ref)} |")
+    print()
+    print("| relform work, from Python | envs | threads | relform.VecEnv env-steps/s | of Rust's | peer | peer env-steps/s | ratio |")
+    print("|---|---:|---:|---:|---:|---|---:|---:|")
+    for o in from_python:
+        name, ref = compared(o)
+        rust = rust_figure(o["relform_python"], o["envs"], o["threads"])
+        share = f"{o['env_steps_per_s'] / rust:.0%}" if rust else "n/a"
+        print(f"| {o['relform_python']} | {o['envs']} | {o['threads']} | {o['env_steps_per_s']:,.0f} | {share} | {name} | {figure(ref)} | {ratio(o['env_steps_per_s'], ref)} |")
 
 
 if __name__ == "__main__":
