@@ -246,7 +246,7 @@ impl VecEnv {
     pub fn step(&mut self, actions: &[u32], out: StepBuffers<'_>) -> Result<()> {
         self.check(Some(actions), &out)?;
         let seed = self.seed;
-        let work = env_steps(
+        let steps = env_steps(
             self.params.layout,
             EnvState {
                 worlds: &mut self.worlds,
@@ -260,13 +260,21 @@ impl VecEnv {
             },
             actions,
             out,
-        )
-        // An env step is a microsecond: hand threads batches, not single envs.
-        .with_min_len(MIN_ENVS_PER_TASK);
-        let run = move || work.try_for_each(|env| env.step(seed));
+        );
         match &self.pool {
-            Some(pool) => pool.install(run),
-            None => run(),
+            // One thread: the caller's, as the envs come (a parallel iterator would run on
+            // rayon's global pool, the one the network uses).
+            None => steps.into_iter().try_for_each(|env| env.step(seed)),
+            // An env step is a microsecond: hand threads batches, not single envs.
+            Some(pool) => {
+                let steps: Vec<EnvStep<'_>> = steps.collect();
+                pool.install(|| {
+                    steps
+                        .into_par_iter()
+                        .with_min_len(MIN_ENVS_PER_TASK)
+                        .try_for_each(|env| env.step(seed))
+                })
+            }
         }
     }
 
@@ -420,57 +428,38 @@ fn env_steps<'a>(
     state: EnvState<'a>,
     actions: &'a [u32],
     out: StepBuffers<'a>,
-) -> impl IndexedParallelIterator<Item = EnvStep<'a>> {
+) -> impl Iterator<Item = EnvStep<'a>> {
     let (w, sw, slots) = (layout.width(), layout.shared_width(), layout.slots());
-    let per_env = (
-        state.worlds.par_iter_mut(),
-        state.run_index.par_iter(),
-        state.episodes_started.par_iter_mut(),
-        state.first_cut.par_iter_mut(),
-        state.finished.par_iter_mut(),
-        (
-            state.final_obs.par_chunks_mut(slots * w),
-            state.final_shared_obs.par_chunks_mut(slots * sw),
-        ),
-        state.reward_parts.par_chunks_mut(slots),
-    );
-    let rows = (
-        actions.par_chunks(slots),
-        out.obs.par_chunks_mut(slots * w),
-        out.shared_obs.par_chunks_mut(slots * sw),
-        out.rewards.par_chunks_mut(slots),
-        out.active.par_chunks_mut(slots),
-        out.dones.par_iter_mut(),
-    );
-    (per_env.into_par_iter(), rows.into_par_iter())
-        .into_par_iter()
-        .map(
-            |(
-                (
-                    world,
-                    &run_index,
-                    episodes_started,
-                    first_cut,
-                    finished,
-                    (final_obs, final_shared_obs),
-                    reward_parts,
-                ),
-                (actions, obs, shared_obs, rewards, active, done),
-            )| EnvStep {
-                run_index,
-                world,
-                episodes_started,
-                first_cut,
-                finished,
-                final_obs,
-                final_shared_obs,
-                reward_parts,
-                actions,
-                obs,
-                shared_obs,
-                rewards,
-                active,
-                done,
-            },
-        )
+    let mut worlds = state.worlds.iter_mut();
+    let mut run_index = state.run_index.iter();
+    let mut episodes_started = state.episodes_started.iter_mut();
+    let mut first_cut = state.first_cut.iter_mut();
+    let mut finished = state.finished.iter_mut();
+    let mut final_obs = state.final_obs.chunks_mut(slots * w);
+    let mut final_shared_obs = state.final_shared_obs.chunks_mut(slots * sw);
+    let mut reward_parts = state.reward_parts.chunks_mut(slots);
+    let mut actions = actions.chunks(slots);
+    let mut obs = out.obs.chunks_mut(slots * w);
+    let mut shared_obs = out.shared_obs.chunks_mut(slots * sw);
+    let mut rewards = out.rewards.chunks_mut(slots);
+    let mut active = out.active.chunks_mut(slots);
+    let mut dones = out.dones.iter_mut();
+    std::iter::from_fn(move || {
+        Some(EnvStep {
+            world: worlds.next()?,
+            run_index: *run_index.next()?,
+            episodes_started: episodes_started.next()?,
+            first_cut: first_cut.next()?,
+            finished: finished.next()?,
+            final_obs: final_obs.next()?,
+            final_shared_obs: final_shared_obs.next()?,
+            reward_parts: reward_parts.next()?,
+            actions: actions.next()?,
+            obs: obs.next()?,
+            shared_obs: shared_obs.next()?,
+            rewards: rewards.next()?,
+            active: active.next()?,
+            done: dones.next()?,
+        })
+    })
 }
