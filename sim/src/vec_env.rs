@@ -17,8 +17,8 @@
 //! to the finished episode, its observations to the new one. The observations of an ended
 //! episode's final state stay readable until the next step ([`VecEnv::final_shared_obs`],
 //! [`VecEnv::final_obs`]): where the time limit cut the episode, their value is what it would
-//! still have earned. So do the step's rewards by component ([`VecEnv::reward_parts`]). Statistics of finished episodes are collected by
-//! [`VecEnv::drain_finished`].
+//! still have earned. So do the step's rewards by component ([`VecEnv::reward_parts`]).
+//! Statistics of finished episodes are collected by [`VecEnv::drain_finished`].
 //!
 //! Env e's k-th episode uses seed `episode_seed(seed, e, k)`, and each env owns its generator,
 //! so results do not depend on the number of threads. A run's actors each step a slice of the
@@ -246,7 +246,7 @@ impl VecEnv {
     pub fn step(&mut self, actions: &[u32], out: StepBuffers<'_>) -> Result<()> {
         self.check(Some(actions), &out)?;
         let seed = self.seed;
-        let steps = env_steps(
+        let mut steps = env_steps(
             self.params.layout,
             EnvState {
                 worlds: &mut self.worlds,
@@ -264,7 +264,7 @@ impl VecEnv {
         match &self.pool {
             // One thread: the caller's, as the envs come (a parallel iterator would run on
             // rayon's global pool, the one the network uses).
-            None => steps.into_iter().try_for_each(|env| env.step(seed)),
+            None => steps.try_for_each(|env| env.step(seed)),
             // An env step is a microsecond: hand threads batches, not single envs.
             Some(pool) => {
                 let steps: Vec<EnvStep<'_>> = steps.collect();
@@ -383,8 +383,8 @@ struct EnvStep<'a> {
 
 impl EnvStep<'_> {
     /// Steps the env and writes its rows; an episode that ended is recorded (unless it was a
-    /// staggered warm-up), its final observations kept, and the env's next
-    /// episode of the run seeded `seed` begins.
+    /// staggered warm-up), its final observations kept, and the env's next episode of the run
+    /// seeded `seed` begins.
     fn step(self, seed: u64) -> Result<()> {
         let world = self.world;
         let n = world.agents();
