@@ -99,7 +99,6 @@ impl Policy {
     /// pass back next time. `state` None, or `episode_start[e]` true, starts env e's agents
     /// from the zero state.
     #[pyo3(signature = (obs, state = None, episode_start = None, deterministic = false))]
-    #[allow(clippy::type_complexity)]
     fn predict<'py>(
         &mut self,
         py: Python<'py>,

@@ -23,6 +23,15 @@ use sim::{StepBuffers, WorldParams};
 
 use crate::scenario::{resolve, sim_error, to_dict};
 
+/// What `step` returns: obs, rewards, terminated, truncated, info.
+type StepResult<'py> = (
+    Bound<'py, PyArray3<f32>>,
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray1<bool>>,
+    Bound<'py, PyArray1<bool>>,
+    Bound<'py, PyDict>,
+);
+
 /// E environments of one scenario, stepped together.
 #[pyclass(module = "relform")]
 pub struct VecEnv {
@@ -264,18 +273,11 @@ impl VecEnv {
     /// bool; info holds `shared_obs`, `active`, the reward components `reward_form`,
     /// `reward_navi`, `reward_avoid`, `final_obs` and `final_shared_obs` (valid where
     /// an episode ended) and `episodes` (a dict per episode that ended, with its env's index).
-    #[allow(clippy::type_complexity)]
     fn step<'py>(
         &mut self,
         py: Python<'py>,
         actions: PyArrayLike2<'py, i64, AllowTypeChange>,
-    ) -> PyResult<(
-        Bound<'py, PyArray3<f32>>,
-        Bound<'py, PyArray2<f32>>,
-        Bound<'py, PyArray1<bool>>,
-        Bound<'py, PyArray1<bool>>,
-        Bound<'py, PyDict>,
-    )> {
+    ) -> PyResult<StepResult<'py>> {
         let (envs, slots) = (self.env.num_envs(), self.layout().slots());
         let given = actions.shape();
         if given != [envs, slots] {
