@@ -23,6 +23,9 @@ use rand_pcg::Pcg64Mcg;
 
 use crate::scenario::{sim_error, to_dict};
 
+/// What `predict` returns: the actions and the next recurrent state.
+type Prediction<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray3<f32>>);
+
 /// A policy loaded from a checkpoint or policy file.
 #[pyclass(module = "relform")]
 pub struct Policy {
@@ -106,7 +109,7 @@ impl Policy {
         state: Option<PyArrayLike3<'py, f32, AllowTypeChange>>,
         episode_start: Option<PyArrayLike1<'py, bool, AllowTypeChange>>,
         deterministic: bool,
-    ) -> PyResult<(Bound<'py, PyArray2<i64>>, Bound<'py, PyArray3<f32>>)> {
+    ) -> PyResult<Prediction<'py>> {
         let (slots, width) = (self.slot_count(), self.net.shape.obs_width);
         let envs = obs.shape()[0];
         if obs.shape() != [envs, slots, width] {
