@@ -40,6 +40,9 @@ def test_a_seed_replays_its_episodes_and_reset_with_it_starts_over():
         return np.stack(out)
 
     a, b = relform.VecEnv(num_envs=4, seed=3), relform.VecEnv(num_envs=4, seed=99, threads=2)
+    b.step(np.ones((4, 4), dtype=np.int64))
+    _, info = b.reset()
+    assert not info["reward_form"].any() and not info["episodes"], "a reset pays nothing"
     np.testing.assert_array_equal(rollout(a), rollout(b))
     np.testing.assert_array_equal(rollout(a), rollout(a))
     assert not np.array_equal(relform.VecEnv(num_envs=4, seed=8).reset()[0], rollout(a)[0])

@@ -223,8 +223,8 @@ impl VecEnv {
         self.worlds.iter_mut().try_for_each(|w| w.set_level(level))
     }
 
-    /// Writes the current observations (after construction, or to re-read them); rewards are
-    /// zeroed and dones set to running.
+    /// Writes the current observations (after construction, or to re-read them); rewards and
+    /// their components are zeroed and dones set to running.
     pub fn observe(&mut self, out: StepBuffers<'_>) -> Result<()> {
         self.check(None, &out)?;
         let l = self.layout();
@@ -239,6 +239,7 @@ impl VecEnv {
             out.rewards[rows].fill(0.0);
             out.dones[e] = Done::Running as u8;
         }
+        self.reward_parts.fill(RewardParts::default());
         Ok(())
     }
 
