@@ -17,7 +17,7 @@ const DICT_ORIGIN: &str = "the config dict";
 
 /// The scenario `config` names, at curriculum `level` if given (else its `scenario.level`).
 pub fn resolve(config: Option<&Bound<'_, PyAny>>, level: Option<usize>) -> PyResult<SimConfig> {
-    let mut resolved = match config {
+    let resolved = match config {
         None => SimConfig::default(),
         Some(c) if c.is_none() => SimConfig::default(),
         Some(c) if c.cast::<PyDict>().is_ok() => {
@@ -43,11 +43,10 @@ pub fn resolve(config: Option<&Bound<'_, PyAny>>, level: Option<usize>) -> PyRes
             SimConfig::from_file(&path).map_err(sim_error)?
         }
     };
-    if let Some(level) = level {
-        resolved.scenario.level = level;
-        resolved.validate().map_err(sim_error)?;
+    match level {
+        Some(level) => resolved.at_level(level).map_err(sim_error),
+        None => Ok(resolved),
     }
-    Ok(resolved)
 }
 
 /// `config` as the dict `resolve` takes back: its TOML document's tables (an unset optional key

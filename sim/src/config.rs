@@ -577,6 +577,13 @@ impl SimConfig {
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
+    /// This configuration with its episodes starting at curriculum `level`, validated.
+    pub fn at_level(mut self, level: usize) -> Result<Self> {
+        self.scenario.level = level;
+        self.validate()?;
+        Ok(self)
+    }
+
     /// Observation slots N_max.
     pub fn slots(&self) -> usize {
         self.max_agents.unwrap_or(self.agents)

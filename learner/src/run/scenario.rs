@@ -8,15 +8,14 @@ pub fn load_config(
     path: Option<&std::path::Path>,
     level: Option<usize>,
 ) -> anyhow::Result<SimConfig> {
-    let mut config = match path {
+    let config = match path {
         Some(p) => SimConfig::from_file(p)?,
         None => SimConfig::default(),
     };
-    if let Some(level) = level {
-        config.scenario.level = level;
-        config.validate()?;
-    }
-    Ok(config)
+    Ok(match level {
+        Some(level) => config.at_level(level)?,
+        None => config,
+    })
 }
 
 /// Frames of an episode's GIF unless `--render-every` says otherwise.
