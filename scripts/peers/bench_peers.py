@@ -143,28 +143,20 @@ PEERS = [
     {"peer": "jaxmarl_simple_spread", "envs": 1024, "threads": 1},
 ]
 
-# relform at the same work: (label, peer it is compared with, bench arguments).
-RELFORM = [
-    ("no lidar, 1 env, 1 thread (mpe2's work)", "mpe2_simple_spread", ["--rays", "0", "--level", "0", "--envs", "1", "--threads", "1"]),
-    ("paper defaults, 1 thread (vs mpe2 per core)", "mpe2_simple_spread", ["--rays", "60", "--level", "3", "--envs", "1024", "--threads", "1"]),
-    ("12 rays, no obstacles (VMAS navigation's work)", "vmas_navigation", ["--rays", "12", "--level", "0", "--envs", "1024,4096", "--threads", "1,2"]),
-    ("paper defaults: 60 rays, level 3", "vmas_navigation", ["--rays", "60", "--level", "3", "--envs", "1024,4096", "--threads", "1,2"]),
-    ("no lidar, no obstacles (JaxMARL's work)", "jaxmarl_simple_spread", ["--rays", "0", "--level", "0", "--envs", "1024", "--threads", "1"]),
+# relform at the peers' work, from Rust (`relform bench sim`) and, where `python` is set, from its
+# Python package: (label, peer it is compared with, rays, level, envs, threads, python).
+WORKS = [
+    ("no lidar, 1 env, 1 thread (mpe2's work)", "mpe2_simple_spread", 0, 0, [1], [1], True),
+    ("paper defaults, 1 thread (vs mpe2 per core)", "mpe2_simple_spread", 60, 3, [1024], [1], False),
+    ("12 rays, no obstacles (VMAS navigation's work)", "vmas_navigation", 12, 0, [1024, 4096], [1, 2], True),
+    ("paper defaults: 60 rays, level 3", "vmas_navigation", 60, 3, [1024, 4096], [1, 2], True),
+    ("no lidar, no obstacles (JaxMARL's work)", "jaxmarl_simple_spread", 0, 0, [1024], [1], True),
 ]
 
 
-# relform's Python package at the same work as the rows of RELFORM (labels shared).
-RELFORM_PYTHON = [
-    (label, peer, {"rays": rays, "level": level, "envs": envs, "threads": threads})
-    for label, peer, rays, level, envs_list, threads_list in [
-        ("no lidar, 1 env, 1 thread (mpe2's work)", "mpe2_simple_spread", 0, 0, [1], [1]),
-        ("12 rays, no obstacles (VMAS navigation's work)", "vmas_navigation", 12, 0, [1024, 4096], [1, 2]),
-        ("paper defaults: 60 rays, level 3", "vmas_navigation", 60, 3, [1024, 4096], [1, 2]),
-        ("no lidar, no obstacles (JaxMARL's work)", "jaxmarl_simple_spread", 0, 0, [1024], [1]),
-    ]
-    for threads in threads_list
-    for envs in envs_list
-]
+def bench_sim_args(rays, level, envs, threads):
+    join = lambda xs: ",".join(map(str, xs))
+    return ["--rays", str(rays), "--level", str(level), "--envs", join(envs), "--threads", join(threads)]
 
 
 def run_peer(spec):
@@ -200,13 +192,20 @@ def main():
             print(json.dumps(line), flush=True)
             peers.append(line)
     ours = []
-    for label, peer, args in RELFORM:
-        for line in run_relform(a.relform, args):
+    for label, peer, rays, level, envs, threads, _ in WORKS:
+        for line in run_relform(a.relform, bench_sim_args(rays, level, envs, threads)):
             line = {"relform": label, "compared_with": peer, **line}
             print(json.dumps(line), flush=True)
             ours.append(line)
     from_python = []
-    for label, peer, spec in RELFORM_PYTHON:
+    python_specs = [
+        (label, peer, {"rays": rays, "level": level, "envs": e, "threads": t})
+        for label, peer, rays, level, envs, threads, python in WORKS
+        if python
+        for t in threads
+        for e in envs
+    ]
+    for label, peer, spec in python_specs:
         for line in run_peer({"peer": "relform_python", **spec}):
             line = {"relform_python": label, "compared_with": peer, **line}
             print(json.dumps(line), flush=True)
