@@ -7,7 +7,8 @@
 //! - [`weights`]: a policy version and its parameters as one flat f32 blob (latest only);
 //! - [`control`]: curriculum level, mode, stop;
 //! - [`services`]: every service name, each scoped by the run id;
-//! - [`domain`]: where those services' files live, closed to other users.
+//! - [`domain`]: where those services' files live, closed to other users;
+//! - [`wire`]: the same messages as bytes on a network link, for actor hosts on other machines.
 //!
 //! This crate knows nothing of the simulator or the networks: only sizes, offsets, names and
 //! checks.
@@ -18,6 +19,7 @@ mod error;
 pub mod rollout_chunk;
 pub mod services;
 pub mod weights;
+pub mod wire;
 
 pub use error::{Error, Result};
 

@@ -90,6 +90,8 @@ fn start_with(
     let settings = TransportSettings {
         run_id,
         actors,
+        first_actor: 0,
+        remote: None,
         dims: reference.dims(),
         params: reference.policy().params.len(),
         normalizer: 0,
@@ -388,6 +390,8 @@ fn a_second_learner_with_the_same_run_id_is_refused() {
     let settings = TransportSettings {
         run_id,
         actors: 0,
+        first_actor: 0,
+        remote: None,
         dims: reference.dims(),
         params: reference.policy().params.len(),
         normalizer: 0,

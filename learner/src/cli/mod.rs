@@ -5,7 +5,9 @@ use clap::{Parser, Subcommand};
 use std::ffi::OsString;
 
 pub mod actor;
+pub mod actors;
 pub mod bench;
+pub mod credentials;
 pub mod distill;
 pub mod drive;
 pub mod eval;
@@ -15,6 +17,7 @@ pub mod render;
 pub mod sim;
 pub mod train;
 
+use crate::run::remote::RefusalLog;
 use crate::run::transport::remove_idle_iceoryx2_files;
 
 /// relform: multi-agent formation and obstacle avoidance with MAPPO, on one workstation.
@@ -49,6 +52,12 @@ enum Command {
     /// Measure throughput; prints one JSON object per line.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Run actors on this machine for a learner on another (`relform train --listen`): K actor
+    /// processes and one bridge to the learner over Zenoh (docs/DISTRIBUTED.md).
+    Actors(actors::ActorsArgs),
+    /// Create a run's credentials for remote actor hosts: one file, given to the learner and
+    /// copied to each host.
+    Credentials(credentials::CredentialsArgs),
     /// One actor process (started by the learner, not by hand).
     #[command(hide = true)]
     Actor(actor::ActorArgs),
@@ -75,6 +84,8 @@ where
         Command::Sim(args) => sim::run(args),
         Command::Drive(args) => drive::run(args),
         Command::Bench(command) => bench::run(command),
+        Command::Actors(args) => actors::run(args),
+        Command::Credentials(args) => credentials::run(args),
         Command::Actor(args) => actor::run(args),
     };
     // The last iceoryx2 process of a run leaves /dev/shm as it found it.
@@ -82,12 +93,18 @@ where
     result
 }
 
-/// Logs to stderr, filtered by `RELFORM_LOG` (e.g. `RELFORM_LOG=debug`; default: info).
+/// Logs to stderr, filtered by `RELFORM_LOG` (e.g. `RELFORM_LOG=debug`; default: info, and
+/// only warnings of Zenoh's own), with the peers Zenoh refused as relform's warnings.
 fn init_logging() {
+    use tracing_subscriber::prelude::*;
     let filter = tracing_subscriber::EnvFilter::try_from_env("RELFORM_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
+    let _ = tracing_subscriber::registry()
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(std::io::stderr)
+                .with_filter(filter),
+        )
+        .with(RefusalLog.with_filter(RefusalLog::filter()))
         .try_init();
 }

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use crate::algo::curriculum::{CurriculumPlan, parse_steps};
 use crate::run::checkpoint;
 use crate::run::config::{RolloutMode, RunConfig, TrainFile};
+use crate::run::launch::Listen;
 use crate::run::scenario::load_config;
 use crate::run::train::{
     DEFAULT_CHECKPOINT_EVERY, DEFAULT_TOTAL_ENV_STEPS, TrainSession, TrainStart, train,
@@ -77,6 +78,18 @@ pub struct TrainArgs {
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,
+    /// Actor slots for actor hosts on other machines (`relform actors --connect`), beside the
+    /// local actors; the environments are split over both (docs/DISTRIBUTED.md).
+    #[arg(long, conflicts_with = "resume", requires = "listen")]
+    pub remote_actors: Option<usize>,
+    /// Listen for actor hosts on this Zenoh endpoint, `tcp/ADDRESS:PORT` (nothing listens
+    /// without it); with --resume, for a run that has remote actor slots.
+    #[arg(long, requires = "credentials")]
+    pub listen: Option<String>,
+    /// The run's credentials (`relform credentials FILE`): only hosts that log in with them are
+    /// admitted.
+    #[arg(long, requires = "listen")]
+    pub credentials: Option<PathBuf>,
 }
 
 /// Runs `relform train`.
@@ -95,6 +108,14 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         start,
         threads: args.threads,
         show_progress: !args.no_progress,
+        listen: args
+            .listen
+            .clone()
+            .zip(args.credentials.clone())
+            .map(|(endpoint, credentials)| Listen {
+                endpoint,
+                credentials,
+            }),
     })
 }
 
@@ -116,6 +137,9 @@ fn fresh_config(args: &TrainArgs) -> anyhow::Result<RunConfig> {
     }
     if let Some(a) = args.actors {
         table.actors = Some(a);
+    }
+    if let Some(remote) = args.remote_actors {
+        table.remote_actors = Some(remote);
     }
     if args.r#async {
         table.mode = Some(RolloutMode::Async);

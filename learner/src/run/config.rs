@@ -45,6 +45,10 @@ pub struct RolloutConfig {
     pub envs: usize,
     /// Actor processes. (default: the most that share `envs` evenly, at most one per core.)
     pub actors: usize,
+    /// Further actor slots, held by actor hosts on other machines (`relform train --listen`,
+    /// docs/DISTRIBUTED.md); `envs` is split over `actors + remote_actors`. (default 0.)
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub remote_actors: usize,
     /// Decision steps per rollout chunk. (default 100: GAE sees 100 steps before bootstrapping.)
     pub chunk_steps: usize,
     /// Chunks each actor contributes per iteration. (default 1.)
@@ -62,6 +66,7 @@ pub struct RolloutConfig {
 pub struct RolloutTable {
     pub envs: Option<usize>,
     pub actors: Option<usize>,
+    pub remote_actors: Option<usize>,
     pub envs_per_actor: Option<usize>,
     pub chunk_steps: Option<usize>,
     pub chunks_per_actor: Option<usize>,
@@ -73,6 +78,7 @@ impl RolloutTable {
     /// The rollout layout: the given keys, the defaults for the others.
     pub fn resolve(&self) -> Result<RolloutConfig, ConfigError> {
         let defaults = RolloutConfig::default();
+        let remote_actors = self.remote_actors.unwrap_or(0);
         let (envs, actors) = match (self.envs, self.envs_per_actor) {
             (Some(envs), Some(per_actor)) => {
                 return Err(ConfigError::out_of_range(
@@ -83,16 +89,21 @@ impl RolloutTable {
             }
             (None, Some(per_actor)) => {
                 let actors = self.actors.unwrap_or(defaults.actors);
-                (actors.saturating_mul(per_actor), actors)
+                ((actors + remote_actors).saturating_mul(per_actor), actors)
             }
             (envs, None) => {
                 let envs = envs.unwrap_or(defaults.envs);
-                (envs, self.actors.unwrap_or_else(|| default_actors(envs)))
+                (
+                    envs,
+                    self.actors
+                        .unwrap_or_else(|| default_actors(envs, remote_actors)),
+                )
             }
         };
         let config = RolloutConfig {
             envs,
             actors,
+            remote_actors,
             chunk_steps: self.chunk_steps.unwrap_or(defaults.chunk_steps),
             chunks_per_actor: self.chunks_per_actor.unwrap_or(defaults.chunks_per_actor),
             mode: self.mode.unwrap_or(defaults.mode),
@@ -115,7 +126,8 @@ impl Default for RolloutConfig {
     fn default() -> Self {
         RolloutConfig {
             envs: DEFAULT_ENVS,
-            actors: default_actors(DEFAULT_ENVS),
+            actors: default_actors(DEFAULT_ENVS, 0),
+            remote_actors: 0,
             chunk_steps: 100,
             chunks_per_actor: 1,
             mode: RolloutMode::Sync,
@@ -130,21 +142,31 @@ pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
-/// The most actors, at most one per core, that share `envs` environments evenly.
-pub fn default_actors(envs: usize) -> usize {
+/// The most local actors, at most one per core, that share `envs` environments evenly with
+/// `remote` remote ones.
+pub fn default_actors(envs: usize, remote: usize) -> usize {
     (1..=cores().min(envs))
         .rev()
-        .find(|&actors| envs.is_multiple_of(actors))
+        .find(|&actors| envs.is_multiple_of(actors + remote))
         .unwrap_or(1)
 }
 
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 impl RolloutConfig {
-    /// Each actor's environments.
+    /// Each actor's environments, local or remote.
     pub fn envs_per_actor(&self) -> usize {
-        self.envs / self.actors.max(1)
+        self.envs / (self.actors + self.remote_actors).max(1)
     }
 
-    /// Env steps of one iteration.
+    /// Env steps of one chunk.
+    pub fn env_steps_per_chunk(&self) -> u64 {
+        (self.envs_per_actor() * self.chunk_steps) as u64
+    }
+
+    /// Env steps of one iteration (every slot's chunks).
     pub fn env_steps_per_iteration(&self) -> u64 {
         (self.chunks_per_actor * self.envs * self.chunk_steps) as u64
     }
@@ -165,13 +187,13 @@ impl RolloutConfig {
                 ));
             }
         }
-        if !self.envs.is_multiple_of(self.actors) {
+        if !self.envs.is_multiple_of(self.actors + self.remote_actors) {
             return Err(ConfigError::out_of_range(
                 "rollout.actors",
                 self.actors,
                 format!(
-                    "must share rollout.envs = {} evenly (or set rollout.envs to a multiple of it)",
-                    self.envs
+                    "with rollout.remote_actors = {}, must share rollout.envs = {} evenly (or set rollout.envs to a multiple of their sum)",
+                    self.remote_actors, self.envs
                 ),
             ));
         }

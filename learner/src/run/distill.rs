@@ -310,7 +310,7 @@ impl Distillation {
             student_drives: self.session.distill.student_sampled,
             teacher_temperature: self.session.distill.temperature,
         };
-        start_actors(&launch, r, dims, net, 0)
+        start_actors(&launch, r, dims, net, 0, None)
     }
 
     fn publish(&self, transport: &mut Transport, version: u64) -> anyhow::Result<()> {

@@ -20,6 +20,7 @@ use sim::SimConfig;
 
 use crate::run::checkpoint::Checkpoint;
 use crate::run::config::RolloutConfig;
+use crate::run::remote::RemoteSettings;
 use crate::run::transport::{ActorCommand, Transport, TransportSettings};
 
 /// How long an iteration may wait for chunks without any arriving, and how long a blocked
@@ -124,19 +125,49 @@ impl ActorLaunch {
     }
 }
 
+/// Where a run's remote actor hosts connect (`relform train --listen`).
+#[derive(Debug, Clone)]
+pub struct Listen {
+    /// The Zenoh endpoint, `tcp/ADDRESS:PORT`.
+    pub endpoint: String,
+    /// The run's credentials file.
+    pub credentials: PathBuf,
+}
+
 /// Creates the run's services and spawns `rollout.actors` actors of `launch` (this program's
 /// `relform actor`), which then wait for the first weights; chunks more than `max_policy_lag`
-/// versions old are dropped (counted, logged).
+/// versions old are dropped (counted, logged). With `listen`, the `rollout.remote_actors`
+/// further slots are held by actor hosts that connect there.
 pub fn start_actors(
     launch: &ActorLaunch,
     rollout: &RolloutConfig,
     dims: ChunkDims,
     net: &ActorCritic,
     max_policy_lag: u64,
+    listen: Option<&Listen>,
 ) -> anyhow::Result<Transport> {
+    let remote = match (listen, rollout.remote_actors) {
+        (None, 0) => None,
+        (Some(listen), slots) if slots > 0 => Some(RemoteSettings {
+            listen: listen.endpoint.clone(),
+            credentials: listen.credentials.clone(),
+            slots,
+            launch_json: serde_json::to_string(launch)?,
+            chunks_per_slot: rollout.chunks_per_actor,
+        }),
+        (Some(listen), _) => anyhow::bail!(
+            "--listen {}: the run has no remote actor slots; give --remote-actors K",
+            listen.endpoint
+        ),
+        (None, slots) => anyhow::bail!(
+            "the run has rollout.remote_actors = {slots}: give --listen tcp/ADDRESS:PORT and --credentials FILE so their hosts can connect"
+        ),
+    };
     Ok(Transport::start(TransportSettings {
         run_id: launch.run_id,
         actors: rollout.actors,
+        first_actor: 0,
+        remote,
         dims,
         params: net.params.len(),
         normalizer: ValueScale::FLOATS,

@@ -87,6 +87,12 @@ pub struct IterationMetrics {
     /// in its sequence numbers), restarts.
     #[serde(default)]
     pub actors: Vec<ActorCounts>,
+    /// Chunks of this iteration's batch that came from remote hosts (runs with remote hosts).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub remote_chunks: Option<u64>,
+    /// Every remote host of this learner session, by name.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub remote_hosts: std::collections::BTreeMap<String, crate::run::remote::HostState>,
     /// Seconds of this iteration spent waiting for chunks, and in the update.
     pub collect_s: f64,
     pub update_s: f64,

@@ -8,6 +8,7 @@
 //! under a controller, [`scenario`] loads the scenario a command names, [`plot`] draws a run's
 //! curves, [`drive`] runs one real vehicle's policy, and [`bench`] measures throughput.
 
+pub mod actor_host;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
@@ -18,6 +19,7 @@ pub mod launch;
 pub mod lock;
 pub mod metrics;
 pub mod plot;
+pub mod remote;
 pub mod scenario;
 pub mod simulate;
 pub mod tensorboard;

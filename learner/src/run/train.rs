@@ -30,8 +30,8 @@ use crate::algo::mappo::Mappo;
 use crate::run::checkpoint::{self, Checkpoint, TrainerState};
 use crate::run::config::{RolloutMode, RunConfig, cores};
 use crate::run::launch::{
-    ActorLaunch, COLLECT_TIMEOUT, SHUTDOWN_GRACE, publish_network, run_id, set_network_threads,
-    start_actors,
+    ActorLaunch, COLLECT_TIMEOUT, Listen, SHUTDOWN_GRACE, publish_network, run_id,
+    set_network_threads, start_actors,
 };
 use crate::run::lock::RunDirLock;
 use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
@@ -65,6 +65,8 @@ pub struct TrainSession {
     /// 1 on a one-core machine; 1 in async mode, where they are not).
     pub threads: Option<usize>,
     pub show_progress: bool,
+    /// Where remote actor hosts connect (runs with `rollout.remote_actors`).
+    pub listen: Option<Listen>,
 }
 
 /// Trains until the budget is spent or Ctrl-C; the checkpoint, `config.toml` and
@@ -114,7 +116,14 @@ pub fn train(session: TrainSession) -> anyhow::Result<()> {
             run_dir.display()
         );
     }
-    let trainer = Trainer::new(config, resumed, init, run_dir, session.show_progress)?;
+    let trainer = Trainer::new(
+        config,
+        resumed,
+        init,
+        run_dir,
+        session.show_progress,
+        session.listen,
+    )?;
     checkpoint::write_atomically(
         &trainer.run_dir.join("config.toml"),
         trainer.config.to_toml()?.as_bytes(),
@@ -142,6 +151,7 @@ struct Trainer {
     metrics: MetricsWriter,
     progress: ProgressBar,
     interrupted: Arc<AtomicBool>,
+    listen: Option<Listen>,
 }
 
 impl Trainer {
@@ -151,6 +161,7 @@ impl Trainer {
         init: Option<Checkpoint>,
         run_dir: PathBuf,
         show_progress: bool,
+        listen: Option<Listen>,
     ) -> anyhow::Result<Self> {
         let net =
             checkpoint::network_for(&config.sim, config.mappo.per_agent_policies, config.seed)?;
@@ -194,6 +205,7 @@ impl Trainer {
             )?,
             progress: progress_bar(config.total_env_steps, show_progress),
             interrupted: Arc::new(AtomicBool::new(false)),
+            listen,
             mappo,
             config,
             run_dir,
@@ -248,7 +260,14 @@ impl Trainer {
             RolloutMode::Sync => 0,
             RolloutMode::Async => 1,
         };
-        start_actors(&launch, r, dims, &self.mappo.net, max_policy_lag)
+        start_actors(
+            &launch,
+            r,
+            dims,
+            &self.mappo.net,
+            max_policy_lag,
+            self.listen.as_ref(),
+        )
     }
 
     fn publish(&self, transport: &mut Transport) -> anyhow::Result<()> {
@@ -269,6 +288,10 @@ impl Trainer {
         let r = self.config.rollout.clone();
         let chunks = r.actors * r.chunks_per_actor;
         let per_iteration = r.env_steps_per_iteration();
+        match transport.wait_for_remote_hosts() {
+            Ok(()) | Err(TransportError::Interrupted) => {}
+            Err(e) => return Err(e.into()),
+        }
         let agents = self.config.sim.agents as u64;
         let started = Instant::now();
         // Logged before the bar first draws, so the line does not land on it; the bar starts
@@ -295,6 +318,9 @@ impl Trainer {
                     Err(e) => return Err(e.into()),
                 };
                 let collect_s = t0.elapsed().as_secs_f64();
+                // Every slot's chunks, unless a remote host was away.
+                let env_steps = batch.len() as u64 * r.env_steps_per_chunk();
+                let remote_chunks = batch.remote_chunks() as u64;
                 let views = batch.views()?;
                 let records: Vec<EpisodeRecord> = views
                     .iter()
@@ -317,8 +343,8 @@ impl Trainer {
                 drop(batch);
                 self.iteration += 1;
                 self.version += 1;
-                self.env_steps += per_iteration;
-                self.agent_steps += per_iteration * agents;
+                self.env_steps += env_steps;
+                self.agent_steps += env_steps * agents;
                 self.publish(&mut transport)?;
 
                 let level = self.curriculum.level;
@@ -337,7 +363,7 @@ impl Trainer {
                 });
                 if let Some(t) =
                     self.curriculum
-                        .observe(per_iteration, figures, self.env_steps, self.iteration)
+                        .observe(env_steps, figures, self.env_steps, self.iteration)
                 {
                     self.progress.suspend(|| {
                         tracing::info!(
@@ -358,7 +384,7 @@ impl Trainer {
                     env_steps: self.env_steps,
                     agent_steps: self.agent_steps,
                     wall_s,
-                    sps: per_iteration as f64 / t0.elapsed().as_secs_f64(),
+                    sps: env_steps as f64 / t0.elapsed().as_secs_f64(),
                     level,
                     policy_version: self.version,
                     episodes,
@@ -377,6 +403,8 @@ impl Trainer {
                     chunks_dropped: self.chunks_dropped_before + stats.dropped_stale,
                     chunks_rejected: self.chunks_rejected_before + stats.rejected,
                     actors: self.actor_counts(stats),
+                    remote_chunks: (r.remote_actors > 0).then_some(remote_chunks),
+                    remote_hosts: transport.remote_hosts().into_iter().collect(),
                     collect_s,
                     update_s,
                     learner_samples_per_s: (update.samples * self.mappo.config.epochs) as f64

@@ -15,6 +15,12 @@
 //! overflow off and a bounded buffer per actor for rollouts (backpressure instead of loss);
 //! history 1 and latest-only for weights and control, so an actor that starts late, or is
 //! respawned, gets the newest.
+//!
+//! With [`TransportSettings::remote`], actor hosts on other machines hold further slots
+//! ([`crate::run::remote`]): their chunks arrive over Zenoh, are admitted through the same
+//! validation, and an iteration waits for the slots whose host is live. An actor host's bridge
+//! runs a transport of its own for its local actors ([`TransportSettings::first_actor`] gives
+//! their slots in the run) and takes their chunks with [`Transport::collect_available`].
 
 use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -31,10 +37,15 @@ use std::time::{Duration, Instant};
 use shm_schema::control::Control;
 use shm_schema::rollout_chunk::{ChunkDims, ChunkHeader, ChunkLayout, ChunkView, validate};
 use shm_schema::weights::WeightsHeader;
+use shm_schema::wire::AlignedBytes;
 use shm_schema::{ALIGNMENT, services};
+
+use crate::run::remote::{HostState, RemoteActors, RemoteSettings, SlotEvent};
 
 /// How long [`Transport::collect`] waits on its listener before checking the actors' liveness.
 const LIVENESS_POLL: Duration = Duration::from_millis(100);
+/// How long it waits there when remote chunks may arrive too (they do not ring the listener).
+const REMOTE_POLL: Duration = Duration::from_millis(2);
 /// How long [`Transport::collect`] waits without a chunk before it names the actors it waits
 /// for (a stopped or stuck process otherwise stalls a run in silence).
 const STALL_WARNING: Duration = Duration::from_secs(30);
@@ -50,7 +61,11 @@ pub struct ActorCommand {
 #[derive(Debug, Clone)]
 pub struct TransportSettings {
     pub run_id: u64,
+    /// Local actor processes.
     pub actors: usize,
+    /// The run's slot of the first local actor (0 for the learner; an actor host's bridge runs
+    /// the slots the learner gave it).
+    pub first_actor: u32,
     /// The dimensions every chunk must have.
     pub dims: ChunkDims,
     /// Floats of network parameters and of normalizer state in a weights message.
@@ -61,6 +76,8 @@ pub struct TransportSettings {
     /// Chunks whose policy is more than this many versions old are dropped (counted, logged).
     pub max_policy_lag: u64,
     pub actor_command: ActorCommand,
+    /// Actor hosts on other machines, after the local slots.
+    pub remote: Option<RemoteSettings>,
 }
 
 /// What one actor slot delivered, over all its incarnations: the counts a run's metrics and
@@ -115,6 +132,7 @@ fn killed_from_outside(status: std::process::ExitStatus) -> bool {
 /// Counters over the whole run.
 #[derive(Debug, Clone, Default)]
 pub struct TransportStats {
+    /// Every slot: the local actors', then the remote hosts'.
     pub actors: Vec<ActorStats>,
     /// Chunks refused by validation.
     pub rejected: u64,
@@ -144,6 +162,8 @@ pub enum TransportError {
         #[source]
         source: std::io::Error,
     },
+    #[error("remote actor hosts: {0:#}")]
+    Remote(anyhow::Error),
     #[error("no chunk for {0:?} while waiting for {1} more")]
     Timeout(Duration, usize),
     /// The interrupt flag ([`Transport::set_interrupt`]) was raised while waiting for chunks.
@@ -168,9 +188,34 @@ fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> TransportErr
 
 type RolloutSample = Sample<ipc::Service, [u8], ChunkHeader>;
 
-/// Chunks held in shared memory until the batch is dropped.
+/// One chunk of a batch: in shared memory, or copied from a remote host.
+enum Held {
+    Shared(RolloutSample),
+    Remote {
+        header: ChunkHeader,
+        payload: AlignedBytes,
+    },
+}
+
+impl Held {
+    fn header(&self) -> &ChunkHeader {
+        match self {
+            Held::Shared(s) => s.user_header(),
+            Held::Remote { header, .. } => header,
+        }
+    }
+
+    fn payload(&self) -> &[u8] {
+        match self {
+            Held::Shared(s) => s.payload(),
+            Held::Remote { payload, .. } => payload.as_slice(),
+        }
+    }
+}
+
+/// Chunks held (in shared memory, until the batch is dropped) for one update.
 pub struct Batch {
-    samples: Vec<RolloutSample>,
+    samples: Vec<Held>,
     dims: ChunkDims,
 }
 
@@ -179,8 +224,21 @@ impl Batch {
     pub fn views(&self) -> Result<Vec<ChunkView<'_>>, shm_schema::Error> {
         self.samples
             .iter()
-            .map(|s| validate(s.user_header(), s.payload(), &self.dims))
+            .map(|s| validate(s.header(), s.payload(), &self.dims))
             .collect()
+    }
+
+    /// Every chunk's header and raw payload (what a bridge forwards).
+    pub fn raw(&self) -> impl Iterator<Item = (&ChunkHeader, &[u8])> {
+        self.samples.iter().map(|s| (s.header(), s.payload()))
+    }
+
+    /// Chunks that came from remote hosts.
+    pub fn remote_chunks(&self) -> usize {
+        self.samples
+            .iter()
+            .filter(|s| matches!(s, Held::Remote { .. }))
+            .count()
     }
 
     pub fn len(&self) -> usize {
@@ -190,6 +248,19 @@ impl Batch {
     pub fn is_empty(&self) -> bool {
         self.samples.is_empty()
     }
+}
+
+/// Refuses a chunk of another run.
+fn check_run(header: &ChunkHeader, run_id: u64) -> Result<(), shm_schema::Error> {
+    if header.run_id != run_id {
+        return Err(shm_schema::Error::Mismatch {
+            what: "rollout chunk",
+            field: "run_id",
+            found: header.run_id,
+            expected: run_id,
+        });
+    }
+    Ok(())
 }
 
 /// Removes the global management files of relform's iceoryx2 domain (`shm_schema::domain`) from
@@ -236,6 +307,7 @@ pub struct Transport {
     last_control: Control,
     stats: TransportStats,
     interrupt: Option<Arc<AtomicBool>>,
+    remote: Option<RemoteActors>,
 }
 
 impl Transport {
@@ -338,10 +410,27 @@ impl Transport {
             .create()
             .map_err(ipc("creating the wake-up notifier"))?;
         tracing::debug!(bytes = layout.bytes, "rollout chunk size");
+        let remote = settings
+            .remote
+            .clone()
+            .map(|r| {
+                RemoteActors::open(
+                    r,
+                    settings.first_actor as usize + settings.actors,
+                    run,
+                    &settings.dims,
+                    settings.params,
+                    settings.normalizer,
+                    settings.buffer_per_actor,
+                )
+            })
+            .transpose()
+            .map_err(TransportError::Remote)?;
+        let slots = settings.actors + remote.as_ref().map_or(0, RemoteActors::slots);
 
         let mut transport = Transport {
             stats: TransportStats {
-                actors: vec![ActorStats::default(); settings.actors],
+                actors: vec![ActorStats::default(); slots],
                 ..Default::default()
             },
             children: (0..settings.actors).map(|_| None).collect(),
@@ -356,6 +445,7 @@ impl Transport {
             control_sequence: 0,
             last_control: Control::default(),
             interrupt: None,
+            remote,
         };
         for k in 0..transport.settings.actors {
             transport.spawn(k)?;
@@ -369,7 +459,7 @@ impl Transport {
             .envs(actors::actor::PROCESS_ENV.iter().copied())
             .args(&cmd.args)
             .arg("--actor-id")
-            .arg(actor.to_string())
+            .arg((self.settings.first_actor as usize + actor).to_string())
             .stdin(Stdio::null())
             // Its own process group: a Ctrl-C in the terminal reaches the learner alone, which
             // checkpoints and then stops the actors in order.
@@ -420,6 +510,9 @@ impl Transport {
             normalizer.len(),
         );
         sample.send().map_err(ipc("sending weights"))?;
+        if let Some(remote) = &mut self.remote {
+            remote.publish_weights(version, params, normalizer);
+        }
         self.version = version;
         self.wake_actors()
     }
@@ -436,6 +529,9 @@ impl Transport {
         self.control
             .send_copy(message)
             .map_err(ipc("sending control"))?;
+        if let Some(remote) = &mut self.remote {
+            remote.publish_control(&message);
+        }
         self.last_control = message;
         self.wake_actors()
     }
@@ -458,95 +554,192 @@ impl Transport {
         Ok(())
     }
 
-    /// Blocks until `count` valid chunks are held (or `timeout` passes without any arriving).
+    /// Blocks until `count` valid chunks are held, and one per chunk an actor contributes
+    /// (`chunks_per_slot`) from each slot of every live remote host — or `timeout` passes without
+    /// any arriving. A host that goes away while the learner waits is no longer waited for.
     pub fn collect(&mut self, count: usize, timeout: Duration) -> Result<Batch, TransportError> {
         let mut samples = Vec::with_capacity(count);
         let mut last_progress = Instant::now();
         let mut warned = false;
         let mut seen = 0;
-        while samples.len() < count {
-            self.drain_into(&mut samples, count)?;
+        loop {
+            let target = count + self.remote_expected();
+            self.drain_into(&mut samples, target)?;
             if samples.len() > seen {
                 seen = samples.len();
                 last_progress = Instant::now();
                 warned = false;
             }
-            if samples.len() >= count {
+            if samples.len() >= target {
                 break;
             }
-            if self
-                .interrupt
-                .as_ref()
-                .is_some_and(|flag| flag.load(Ordering::SeqCst))
-            {
+            if self.interrupted() {
                 return Err(TransportError::Interrupted);
             }
             if last_progress.elapsed() > timeout {
-                return Err(TransportError::Timeout(timeout, count - samples.len()));
+                return Err(TransportError::Timeout(timeout, target - samples.len()));
             }
             if !warned && last_progress.elapsed() > STALL_WARNING {
                 warned = true;
-                let silent: Vec<String> = (0..self.children.len())
-                    .filter(|&k| {
-                        !samples
-                            .iter()
-                            .any(|s| s.user_header().actor_id as usize == k)
-                    })
-                    .map(|k| match self.actor_pid(k) {
-                        Some(pid) => format!("actor {k} (pid {pid})"),
-                        None => format!("actor {k}"),
-                    })
-                    .collect();
-                tracing::warn!(
-                    waited_s = last_progress.elapsed().as_secs(),
-                    "no chunk for {} s from {}: a stopped (SIGSTOP) or stuck process? The run waits up to {} s",
-                    last_progress.elapsed().as_secs(),
-                    silent.join(", "),
-                    timeout.as_secs()
-                );
+                self.warn_silent(&samples, last_progress.elapsed(), timeout);
             }
-            // A signal (Ctrl-C, which the trainer turns into a checkpoint) ends the wait early;
-            // that is a wake-up like any other, not a failure of the transport.
-            match self.ready.timed_wait(|_| {}, LIVENESS_POLL) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                Err(e) => return Err(ipc("waiting for rollouts")(e)),
-            }
-            // What an actor sent before it ended is received before its resources are cleaned up.
-            self.drain_into(&mut samples, count)?;
-            self.check_actors()?;
-            self.serve_late_subscribers()?;
+            self.wait_once(&mut samples, target)?;
         }
         self.stats.last_policy_lag = samples
             .iter()
-            .map(|s| self.version.saturating_sub(s.user_header().policy_version))
+            .map(|s| self.version.saturating_sub(s.header().policy_version))
             .max()
             .unwrap_or(0);
         // In the actors' order, not the order they happened to arrive in: the update (its
         // minibatches are drawn over the batch's environments in this order) is then the same
         // on every run of a seed, and the same with one actor or several (envs are numbered
         // over the run, actor k holding the k-th share).
-        samples.sort_by_key(|s| (s.user_header().actor_id, s.user_header().sequence));
+        samples.sort_by_key(|s| (s.header().actor_id, s.header().sequence));
         Ok(Batch {
             samples,
             dims: self.settings.dims,
         })
     }
 
-    fn drain_into(
+    /// The chunks that have arrived, at most `max`, waiting up to `wait` for the first; keeps the
+    /// actors alive as [`Transport::collect`] does. An actor host's bridge forwards them.
+    pub fn collect_available(
         &mut self,
-        samples: &mut Vec<RolloutSample>,
-        count: usize,
-    ) -> Result<(), TransportError> {
+        max: usize,
+        wait: Duration,
+    ) -> Result<Batch, TransportError> {
+        let mut samples = Vec::new();
+        self.drain_into(&mut samples, max)?;
+        if samples.is_empty() && max > 0 {
+            match self.ready.timed_wait(|_| {}, wait) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(ipc("waiting for rollouts")(e)),
+            }
+        }
+        self.drain_into(&mut samples, max)?;
+        self.check_actors()?;
+        self.serve_late_subscribers()?;
+        Ok(Batch {
+            samples,
+            dims: self.settings.dims,
+        })
+    }
+
+    fn interrupted(&self) -> bool {
+        self.interrupt
+            .as_ref()
+            .is_some_and(|flag| flag.load(Ordering::SeqCst))
+    }
+
+    /// Chunks of an iteration the live remote hosts owe.
+    fn remote_expected(&self) -> usize {
+        self.settings
+            .remote
+            .as_ref()
+            .zip(self.remote.as_ref())
+            .map_or(0, |(s, r)| s.chunks_per_slot * r.live_slots())
+    }
+
+    /// One wait for chunks (a signal — Ctrl-C, which the trainer turns into a checkpoint — ends
+    /// it early, a wake-up like any other), then the actors' and the remote hosts' upkeep.
+    fn wait_once(&mut self, samples: &mut Vec<Held>, target: usize) -> Result<(), TransportError> {
+        let poll = if self.remote.is_some() {
+            REMOTE_POLL
+        } else {
+            LIVENESS_POLL
+        };
+        match self.ready.timed_wait(|_| {}, poll) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => return Err(ipc("waiting for rollouts")(e)),
+        }
+        // What an actor sent before it ended is received before its resources are cleaned up.
+        self.drain_into(samples, target)?;
+        self.check_actors()?;
+        self.serve_late_subscribers()?;
+        if let Some(remote) = &mut self.remote {
+            remote.serve();
+        }
+        Ok(())
+    }
+
+    /// Names the slots that sent nothing for a while (a stopped or stuck process, a silent host).
+    fn warn_silent(&self, samples: &[Held], waited: Duration, timeout: Duration) {
+        let silent: Vec<String> = (0..self.stats.actors.len())
+            .filter(|&k| {
+                !samples
+                    .iter()
+                    .any(|s| s.header().actor_id as usize == self.slot(k))
+            })
+            .map(|k| match self.actor_pid(k) {
+                Some(pid) => format!("actor {} (pid {pid})", self.slot(k)),
+                None => format!("actor {}", self.slot(k)),
+            })
+            .collect();
+        tracing::warn!(
+            waited_s = waited.as_secs(),
+            "no chunk for {} s from {}: a stopped (SIGSTOP) or stuck process, or a silent host? The run waits up to {} s",
+            waited.as_secs(),
+            silent.join(", "),
+            timeout.as_secs()
+        );
+    }
+
+    /// The run's slot of local index `k`.
+    fn slot(&self, k: usize) -> usize {
+        self.settings.first_actor as usize + k
+    }
+
+    /// Blocks until every remote slot has a host (each host gets the newest weights and control
+    /// state as it joins), or the interrupt flag is raised. Without remote hosts it returns at
+    /// once.
+    pub fn wait_for_remote_hosts(&mut self) -> Result<(), TransportError> {
+        let mut last_log = Instant::now();
+        loop {
+            let Some(remote) = &mut self.remote else {
+                return Ok(());
+            };
+            remote.serve();
+            if remote.claimed_slots() >= remote.slots() {
+                return Ok(());
+            }
+            if last_log.elapsed() > Duration::from_secs(10) {
+                last_log = Instant::now();
+                tracing::info!(
+                    joined = remote.claimed_slots(),
+                    of = remote.slots(),
+                    "still waiting for remote actor hosts"
+                );
+            }
+            if self.interrupted() {
+                return Err(TransportError::Interrupted);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+            self.check_actors()?;
+            self.serve_late_subscribers()?;
+        }
+    }
+
+    /// Every remote host's state, by name (empty without remote hosts).
+    pub fn remote_hosts(&self) -> Vec<(String, HostState)> {
+        self.remote.as_ref().map_or(Vec::new(), |r| {
+            r.hosts()
+                .iter()
+                .map(|(name, state)| (name.clone(), state.clone()))
+                .collect()
+        })
+    }
+
+    fn drain_into(&mut self, samples: &mut Vec<Held>, count: usize) -> Result<(), TransportError> {
         while samples.len() < count {
             let Some(sample) = self
                 .subscriber
                 .receive()
                 .map_err(ipc("receiving a rollout"))?
             else {
-                return Ok(());
+                break;
             };
             let header = *sample.user_header();
-            let verdict = self.admit(&sample);
+            let verdict = self.admit(&header, sample.payload());
             if let Err(e) = verdict {
                 tracing::warn!(
                     actor = header.actor_id,
@@ -558,7 +751,8 @@ impl Transport {
                 continue;
             }
             // A stale chunk was received, not lost: its sequence number counts as seen.
-            let actor = &mut self.stats.actors[header.actor_id as usize];
+            let index = (header.actor_id - self.settings.first_actor) as usize;
+            let actor = &mut self.stats.actors[index];
             if header.sequence != actor.next_sequence {
                 tracing::warn!(
                     actor = header.actor_id,
@@ -580,24 +774,43 @@ impl Transport {
                 continue;
             }
             actor.counts.chunks += 1;
-            samples.push(sample);
+            samples.push(Held::Shared(sample));
+        }
+        let Some(remote) = &mut self.remote else {
+            return Ok(());
+        };
+        let (run_id, dims) = (self.settings.run_id, self.settings.dims);
+        let stats = &mut self.stats;
+        while samples.len() < count {
+            let Some(chunk) = remote.next_chunk(
+                self.version,
+                self.settings.max_policy_lag,
+                |header, payload| {
+                    validate(header, payload, &dims)?;
+                    check_run(header, run_id)
+                },
+                |slot, event| match event {
+                    SlotEvent::Admitted => stats.actors[slot].counts.chunks += 1,
+                    SlotEvent::Skipped(n) => stats.actors[slot].counts.lost += n,
+                },
+            ) else {
+                break;
+            };
+            samples.push(Held::Remote {
+                header: chunk.header,
+                payload: chunk.payload,
+            });
         }
         Ok(())
     }
 
-    /// Validates a received chunk and checks that it belongs to this run and one of its actors.
-    fn admit(&self, sample: &RolloutSample) -> Result<(), shm_schema::Error> {
-        let header = sample.user_header();
-        validate(header, sample.payload(), &self.settings.dims)?;
-        if header.run_id != self.settings.run_id {
-            return Err(shm_schema::Error::Mismatch {
-                what: "rollout chunk",
-                field: "run_id",
-                found: header.run_id,
-                expected: self.settings.run_id,
-            });
-        }
-        if header.actor_id as usize >= self.settings.actors {
+    /// Validates a received chunk and checks that it belongs to this run and one of its local
+    /// actors.
+    fn admit(&self, header: &ChunkHeader, payload: &[u8]) -> Result<(), shm_schema::Error> {
+        validate(header, payload, &self.settings.dims)?;
+        check_run(header, self.settings.run_id)?;
+        let first = self.settings.first_actor;
+        if header.actor_id < first || (header.actor_id - first) as usize >= self.settings.actors {
             return Err(shm_schema::Error::Invalid {
                 what: "rollout chunk",
                 field: "actor_id",
