@@ -5,8 +5,10 @@ use clap::{Parser, Subcommand};
 use std::ffi::OsString;
 
 pub mod actor;
+#[cfg(feature = "remote")]
 pub mod actors;
 pub mod bench;
+#[cfg(feature = "remote")]
 pub mod credentials;
 pub mod distill;
 pub mod drive;
@@ -17,6 +19,7 @@ pub mod render;
 pub mod sim;
 pub mod train;
 
+#[cfg(feature = "remote")]
 use crate::run::remote::RefusalLog;
 use crate::run::transport::remove_idle_iceoryx2_files;
 
@@ -54,9 +57,11 @@ enum Command {
     Bench(bench::BenchCommand),
     /// Run actors on this machine for a learner on another (`relform train --listen`): K actor
     /// processes and one bridge to the learner over Zenoh (docs/DISTRIBUTED.md).
+    #[cfg(feature = "remote")]
     Actors(actors::ActorsArgs),
     /// Create a run's credentials for remote actor hosts: one file, given to the learner and
     /// copied to each host.
+    #[cfg(feature = "remote")]
     Credentials(credentials::CredentialsArgs),
     /// One actor process (started by the learner, not by hand).
     #[command(hide = true)]
@@ -84,7 +89,9 @@ where
         Command::Sim(args) => sim::run(args),
         Command::Drive(args) => drive::run(args),
         Command::Bench(command) => bench::run(command),
+        #[cfg(feature = "remote")]
         Command::Actors(args) => actors::run(args),
+        #[cfg(feature = "remote")]
         Command::Credentials(args) => credentials::run(args),
         Command::Actor(args) => actor::run(args),
     };
@@ -99,12 +106,12 @@ fn init_logging() {
     use tracing_subscriber::prelude::*;
     let filter = tracing_subscriber::EnvFilter::try_from_env("RELFORM_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
-    let _ = tracing_subscriber::registry()
-        .with(
-            tracing_subscriber::fmt::layer()
-                .with_writer(std::io::stderr)
-                .with_filter(filter),
-        )
-        .with(RefusalLog.with_filter(RefusalLog::filter()))
-        .try_init();
+    let registry = tracing_subscriber::registry().with(
+        tracing_subscriber::fmt::layer()
+            .with_writer(std::io::stderr)
+            .with_filter(filter),
+    );
+    #[cfg(feature = "remote")]
+    let registry = registry.with(RefusalLog.with_filter(RefusalLog::filter()));
+    let _ = registry.try_init();
 }

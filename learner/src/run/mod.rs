@@ -8,6 +8,7 @@
 //! under a controller, [`scenario`] loads the scenario a command names, [`plot`] draws a run's
 //! curves, [`drive`] runs one real vehicle's policy, and [`bench`] measures throughput.
 
+#[cfg(feature = "remote")]
 pub mod actor_host;
 pub mod bench;
 pub mod checkpoint;

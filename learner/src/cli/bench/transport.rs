@@ -23,6 +23,17 @@ pub struct TransportBenchArgs {
     /// process started with an actor's environment, `actors::actor::PROCESS_ENV`).
     #[arg(long, hide = true)]
     pub rollout_only: bool,
+    /// Comma-separated transports: iceoryx2 (zero-copy), uds (a Unix socket), zenoh (remote
+    /// actor hosts' transport, over TCP).
+    #[arg(long, value_delimiter = ',', default_value = "iceoryx2,uds")]
+    pub transport: Vec<String>,
+    /// Where the Zenoh consumer listens.
+    #[arg(long, default_value = "tcp/127.0.0.1:7448")]
+    pub zenoh_listen: String,
+    /// Run the producers in this network namespace (`ip netns exec`, as root), to measure
+    /// Zenoh across a link; --zenoh-listen must then be an address the namespace reaches.
+    #[arg(long)]
+    pub producer_netns: Option<String>,
 }
 
 impl TransportBenchArgs {
@@ -34,6 +45,9 @@ impl TransportBenchArgs {
             seconds: self.seconds,
             rollout_envs: self.rollout_envs,
             rollout_only: self.rollout_only,
+            transports: self.transport.clone(),
+            zenoh_listen: self.zenoh_listen.clone(),
+            producer_netns: self.producer_netns.clone(),
         }
     }
 }
@@ -51,6 +65,9 @@ pub struct ProducerArgs {
     /// Seconds to produce for.
     #[arg(long)]
     pub seconds: f64,
+    /// Zenoh: the run's credentials file.
+    #[arg(long)]
+    pub credentials: Option<std::path::PathBuf>,
 }
 
 impl ProducerArgs {
@@ -61,6 +78,7 @@ impl ProducerArgs {
             name: self.name.clone(),
             bytes: self.bytes,
             seconds: self.seconds,
+            credentials: self.credentials.clone(),
         }
     }
 }

@@ -1,10 +1,13 @@
 //! `relform bench transport`: chunks per second between producer processes and one consumer,
 //! over iceoryx2 zero-copy (the producer writes into the loaned sample, the consumer reads it
 //! in place) against a Unix domain socket (the producer writes a buffer that the kernel copies,
-//! the consumer reads into a buffer of its own: a copy on each side). Both producers write every
-//! byte of every chunk and the consumer reads every byte, so the work around the transport is
-//! the same. Then, in a real rollout, the share of an actor's time spent in transport and its
-//! agent-steps per second with inference included.
+//! the consumer reads into a buffer of its own: a copy on each side), and over Zenoh as remote
+//! actor hosts use it (each producer a client session logged in with a run's credentials,
+//! blocking puts over TCP to a listening consumer; across hosts when the producers run in
+//! another network namespace). Every producer writes every byte of every chunk and the
+//! consumer reads every byte, so the work around the transport is the same. Then, in a real
+//! rollout, the share of an actor's time spent in transport and its agent-steps per second with
+//! inference included.
 
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
@@ -37,6 +40,12 @@ pub struct TransportBench {
     /// Only the rollout measurement, in this process (how `bench transport` runs it: in a
     /// process started with an actor's environment, `actors::actor::PROCESS_ENV`).
     pub rollout_only: bool,
+    /// The transports measured: `iceoryx2`, `uds`, `zenoh`.
+    pub transports: Vec<String>,
+    /// Where the Zenoh consumer listens.
+    pub zenoh_listen: String,
+    /// Run the producers in this network namespace (`ip netns exec`), to measure across a link.
+    pub producer_netns: Option<String>,
 }
 
 /// What is measured by the hidden `relform bench transport-producer`.
@@ -48,6 +57,8 @@ pub struct Producer {
     pub bytes: usize,
     /// Seconds to produce for.
     pub seconds: f64,
+    /// Zenoh: the run's credentials file.
+    pub credentials: Option<PathBuf>,
 }
 
 #[derive(Serialize)]
@@ -57,6 +68,9 @@ struct Line {
     actors: usize,
     chunks_per_s: f64,
     gb_per_s: f64,
+    /// The producers' network namespace, when measured across a link.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    netns: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     transport_fraction: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -78,6 +92,7 @@ impl Line {
             actors,
             chunks_per_s,
             gb_per_s: chunks_per_s * chunk_bytes as f64 / 1e9,
+            netns: None,
             transport_fraction: None,
             agent_steps_per_s: None,
         }
@@ -105,13 +120,26 @@ pub fn transport(args: &TransportBench) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&rollout(args)?)?);
         return Ok(());
     }
+    for name in &args.transports {
+        anyhow::ensure!(
+            ["iceoryx2", "uds", "zenoh"].contains(&name.as_str()),
+            "--transport {name}: measure iceoryx2, uds or zenoh"
+        );
+    }
     for &bytes in &args.chunk_bytes {
         for &actors in &args.actors {
-            let zero_copy = iceoryx2_pair(bytes, actors, args.seconds)?;
-            println!("{}", serde_json::to_string(&zero_copy)?);
-            let socket = socket_pair(bytes, actors, args.seconds)?;
-            println!("{}", serde_json::to_string(&socket)?);
+            for name in &args.transports {
+                let line = match name.as_str() {
+                    "iceoryx2" => iceoryx2_pair(bytes, actors, args.seconds)?,
+                    "uds" => socket_pair(bytes, actors, args.seconds)?,
+                    _ => zenoh_pair(bytes, actors, args)?,
+                };
+                println!("{}", serde_json::to_string(&line)?);
+            }
         }
+    }
+    if !args.transports.iter().any(|t| t == "iceoryx2") {
+        return Ok(());
     }
     let status = Command::new(std::env::current_exe()?)
         .envs(actors::actor::PROCESS_ENV.iter().copied())
@@ -135,9 +163,32 @@ fn spawn_producers(
     actors: usize,
     seconds: f64,
 ) -> anyhow::Result<Vec<Child>> {
+    spawn_producers_with(transport, name, bytes, actors, seconds, None, None)
+}
+
+/// Producer processes, logged in with `credentials` if given, inside network namespace `netns`
+/// if given.
+fn spawn_producers_with(
+    transport: &str,
+    name: &str,
+    bytes: usize,
+    actors: usize,
+    seconds: f64,
+    credentials: Option<&std::path::Path>,
+    netns: Option<&str>,
+) -> anyhow::Result<Vec<Child>> {
+    let program = std::env::current_exe()?;
     (0..actors)
         .map(|_| {
-            Ok(Command::new(std::env::current_exe()?)
+            let mut command = match netns {
+                Some(ns) => {
+                    let mut c = Command::new("ip");
+                    c.args(["netns", "exec", ns]).arg(&program);
+                    c
+                }
+                None => Command::new(&program),
+            };
+            command
                 .args([
                     "bench",
                     "transport-producer",
@@ -151,8 +202,11 @@ fn spawn_producers(
                     &bytes.to_string(),
                     "--seconds",
                     &seconds.to_string(),
-                ])
-                .spawn()?)
+                ]);
+            if let Some(path) = credentials {
+                command.arg("--credentials").arg(path);
+            }
+            Ok(command.spawn()?)
         })
         .collect()
 }
@@ -219,6 +273,73 @@ fn iceoryx2_pair(bytes: usize, actors: usize, seconds: f64) -> anyhow::Result<Li
     }
     node.try_cleanup_dead_nodes();
     Ok(Line::throughput("iceoryx2", bytes, actors, chunks, seconds))
+}
+
+#[cfg(feature = "remote")]
+fn zenoh_pair(bytes: usize, actors: usize, args: &TransportBench) -> anyhow::Result<Line> {
+    use zenoh::Wait;
+    let seconds = args.seconds;
+    let dir = std::env::temp_dir().join(format!("relform-bench-zenoh-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let credentials = dir.join("credentials");
+    let _ = std::fs::remove_file(&credentials);
+    crate::run::remote::Credentials::create(&credentials)?;
+    let session = zenoh::open(crate::run::remote::learner_config(
+        &args.zenoh_listen,
+        &credentials,
+    )?)
+    .wait()
+    .map_err(|e| anyhow::anyhow!("listening on {}: {e}", args.zenoh_listen))?;
+    let subscriber = session
+        .declare_subscriber("relform/bench/*")
+        .with(zenoh::handlers::FifoChannel::new(BENCH_BUFFER * actors))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?;
+    let warm_up = seconds / 4.0;
+    // Producers that must first connect get a few seconds more.
+    let mut children = spawn_producers_with(
+        "zenoh",
+        &args.zenoh_listen,
+        bytes,
+        actors,
+        warm_up + seconds + 3.0,
+        Some(&credentials),
+        args.producer_netns.as_deref(),
+    )?;
+    // Start the clock at the first chunk: the producers' start-up is not the transport's.
+    let first = subscriber
+        .recv_timeout(Duration::from_secs(20))
+        .map_err(|e| anyhow::anyhow!("receiving: {e}"))?
+        .ok_or_else(|| anyhow::anyhow!("no Zenoh producer connected within 20 s"))?;
+    let mut sink = consume(&first.payload().to_bytes());
+    let start = Instant::now();
+    let mut chunks = 0u64;
+    let window = Duration::from_secs_f64(warm_up)..Duration::from_secs_f64(warm_up + seconds);
+    while start.elapsed() < window.end {
+        if let Some(sample) = subscriber
+            .recv_timeout(Duration::from_millis(10))
+            .map_err(|e| anyhow::anyhow!("receiving: {e}"))?
+        {
+            sink = sink.wrapping_add(consume(&sample.payload().to_bytes()));
+            if window.contains(&start.elapsed()) {
+                chunks += 1;
+            }
+        }
+    }
+    black_box(sink);
+    for c in &mut children {
+        c.kill().ok();
+        c.wait().ok();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut line = Line::throughput("zenoh", bytes, actors, chunks, seconds);
+    line.netns = args.producer_netns.clone();
+    Ok(line)
+}
+
+#[cfg(not(feature = "remote"))]
+fn zenoh_pair(_bytes: usize, _actors: usize, _args: &TransportBench) -> anyhow::Result<Line> {
+    anyhow::bail!("--transport zenoh: this relform was built without the `remote` feature")
 }
 
 fn socket_pair(bytes: usize, actors: usize, seconds: f64) -> anyhow::Result<Line> {
@@ -316,6 +437,31 @@ pub fn producer(args: &Producer) -> anyhow::Result<()> {
             while Instant::now() < deadline {
                 buffer.fill(k);
                 if stream.write_all(&buffer).is_err() {
+                    break;
+                }
+                k = k.wrapping_add(1);
+            }
+        }
+        #[cfg(feature = "remote")]
+        "zenoh" => {
+            use zenoh::Wait;
+            let credentials = args
+                .credentials
+                .as_deref()
+                .ok_or_else(|| anyhow::anyhow!("a Zenoh producer needs --credentials"))?;
+            let credentials = crate::run::remote::Credentials::read(credentials)?;
+            let session = zenoh::open(crate::run::remote::host_config(&args.name, &credentials)?)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("connecting to {}: {e}", args.name))?;
+            let key = format!("relform/bench/{}", std::process::id());
+            let publisher = session
+                .declare_publisher(key)
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("declaring the publisher: {e}"))?;
+            while Instant::now() < deadline {
+                // A fresh buffer per chunk, as the bridge encodes each chunk into one.
+                if publisher.put(vec![k; args.bytes]).wait().is_err() {
                     break;
                 }
                 k = k.wrapping_add(1);
