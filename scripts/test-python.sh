@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The Python package's tests: installs ./python with its test dependencies (maturin builds the
 # extension; pytest, PettingZoo, Gymnasium and TensorBoard come from PyPI) into a virtualenv,
-# and runs pytest python/tests. The TensorBoard tests run the `relform` binary: this builds it
-# (the dev profile `cargo test --workspace` has already built) unless $RELFORM names one.
+# and runs pytest python/tests. The TensorBoard tests run the `relform` command line: the
+# `relform-under-test` binary `cargo test --workspace` has built (the same `learner::cli`), else
+# the `relform` binary, built here, unless $RELFORM names one.
 #
 # PYTHON_VENV: an existing virtualenv to install into (default: a throwaway one).
 set -euo pipefail
@@ -17,7 +18,13 @@ fi
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
 "$venv/bin/pip" install --quiet "./python[test]"
 if [ -z "${RELFORM:-}" ]; then
-  cargo build --quiet --bin relform
-  export RELFORM="${CARGO_TARGET_DIR:-target}/debug/relform"
+  # `cargo build --bin relform` would build the world again: without the tests' dev-dependencies
+  # the features of shared crates differ, and so does every crate above them.
+  RELFORM="${CARGO_TARGET_DIR:-target}/debug/relform-under-test"
+  if [ ! -x "$RELFORM" ]; then
+    cargo build --quiet --bin relform
+    RELFORM="${CARGO_TARGET_DIR:-target}/debug/relform"
+  fi
+  export RELFORM
 fi
 "$venv/bin/python" -m pytest -q python/tests
