@@ -62,6 +62,49 @@ pub struct ChunkDims {
     pub flags: u32,
 }
 
+impl ChunkDims {
+    /// Every dimension, in field order (how a network message carries them).
+    pub fn to_array(&self) -> [u32; 9] {
+        [
+            self.steps,
+            self.envs,
+            self.slots,
+            self.obs_width,
+            self.shared_width,
+            self.actions,
+            self.hidden,
+            self.max_episodes,
+            self.flags,
+        ]
+    }
+
+    /// The dimensions [`ChunkDims::to_array`] wrote.
+    pub fn from_array(dims: [u32; 9]) -> Self {
+        let [
+            steps,
+            envs,
+            slots,
+            obs_width,
+            shared_width,
+            actions,
+            hidden,
+            max_episodes,
+            flags,
+        ] = dims;
+        ChunkDims {
+            steps,
+            envs,
+            slots,
+            obs_width,
+            shared_width,
+            actions,
+            hidden,
+            max_episodes,
+            flags,
+        }
+    }
+}
+
 /// The iceoryx2 user header of a rollout chunk.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]

@@ -134,18 +134,7 @@ pub fn encode_chunk(envelope: &ChunkEnvelope, header: &ChunkHeader, payload: &[u
         .u64(header.policy_version)
         .u32(header.level)
         .u32(header.episodes);
-    let d = &header.dims;
-    for x in [
-        d.steps,
-        d.envs,
-        d.slots,
-        d.obs_width,
-        d.shared_width,
-        d.actions,
-        d.hidden,
-        d.max_episodes,
-        d.flags,
-    ] {
+    for x in header.dims.to_array() {
         w.u32(x);
     }
     w.0.extend_from_slice(payload);
@@ -169,17 +158,11 @@ pub fn decode_chunk(bytes: &[u8]) -> Result<(ChunkEnvelope, ChunkHeader, Aligned
     let policy_version = r.u64("policy_version")?;
     let level = r.u32("level")?;
     let episodes = r.u32("episodes")?;
-    let dims = ChunkDims {
-        steps: r.u32("dims.steps")?,
-        envs: r.u32("dims.envs")?,
-        slots: r.u32("dims.slots")?,
-        obs_width: r.u32("dims.obs_width")?,
-        shared_width: r.u32("dims.shared_width")?,
-        actions: r.u32("dims.actions")?,
-        hidden: r.u32("dims.hidden")?,
-        max_episodes: r.u32("dims.max_episodes")?,
-        flags: r.u32("dims.flags")?,
-    };
+    let mut dims = [0u32; 9];
+    for d in &mut dims {
+        *d = r.u32("dims")?;
+    }
+    let dims = ChunkDims::from_array(dims);
     let header = ChunkHeader {
         schema_version,
         actor_id,

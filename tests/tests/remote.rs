@@ -607,7 +607,7 @@ impl HandHost {
     /// Sends a freshly collected chunk under (incarnation, link sequence).
     fn send(&mut self, incarnation: u64, link_sequence: u64) {
         use shm_schema::rollout_chunk::{ChunkHeader, ChunkLayout, carve};
-        let dims = learner::run::remote::dims_from_array(self.reply.dims);
+        let dims = shm_schema::rollout_chunk::ChunkDims::from_array(self.reply.dims);
         let bytes = ChunkLayout::of(&dims).unwrap().bytes;
         let mut buffer = vec![0u64; bytes / 8 + 16];
         let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);

@@ -26,6 +26,7 @@ use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::{Sample, SampleKind};
 
+use shm_schema::rollout_chunk::ChunkDims;
 use shm_schema::wire::{self, ChunkEnvelope};
 
 use crate::run::launch::{ActorLaunch, SHUTDOWN_GRACE, run_id};
@@ -308,7 +309,7 @@ impl Bridge {
             run_id: launch.run_id,
             actors: self.settings.actors,
             first_actor: reply.first_slot,
-            dims: remote::dims_from_array(reply.dims),
+            dims: ChunkDims::from_array(reply.dims),
             params: reply.params,
             normalizer: reply.normalizer,
             buffer_per_actor: reply.buffer_per_actor,

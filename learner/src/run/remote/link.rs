@@ -17,7 +17,7 @@ use shm_schema::wire;
 
 use super::{
     Ack, CONNECT_TRY, Credentials, HostCounts, HostState, JoinReply, JoinRequest, LEASE,
-    RemoteChunk, RemoteSettings, SlotEvent, check_host_name, dims_to_array, keys,
+    RemoteChunk, RemoteSettings, SlotEvent, check_host_name, keys,
 };
 
 /// Refuses an endpoint this build cannot use.
@@ -170,7 +170,7 @@ impl RemoteActors {
             run_id,
             first_slot: 0,
             launch_json: settings.launch_json.clone(),
-            dims: dims_to_array(dims),
+            dims: dims.to_array(),
             params,
             normalizer,
             buffer_per_actor,

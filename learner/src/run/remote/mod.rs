@@ -35,7 +35,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use shm_schema::rollout_chunk::{ChunkDims, ChunkHeader};
+use shm_schema::rollout_chunk::ChunkHeader;
 use shm_schema::wire::AlignedBytes;
 
 #[cfg(feature = "remote")]
@@ -196,7 +196,7 @@ pub struct JoinReply {
     pub first_slot: u32,
     /// The actors' launch ([`crate::run::launch::ActorLaunch`] as JSON).
     pub launch_json: String,
-    /// Every chunk dimension, in [`ChunkDims`] field order.
+    /// Every chunk dimension ([`shm_schema::rollout_chunk::ChunkDims::to_array`]).
     pub dims: [u32; 9],
     pub params: usize,
     pub normalizer: usize,
@@ -210,45 +210,6 @@ pub struct Ack {
     pub incarnation: u64,
     pub slot: u32,
     pub link_sequence: u64,
-}
-
-pub fn dims_to_array(d: &ChunkDims) -> [u32; 9] {
-    [
-        d.steps,
-        d.envs,
-        d.slots,
-        d.obs_width,
-        d.shared_width,
-        d.actions,
-        d.hidden,
-        d.max_episodes,
-        d.flags,
-    ]
-}
-
-pub fn dims_from_array(a: [u32; 9]) -> ChunkDims {
-    let [
-        steps,
-        envs,
-        slots,
-        obs_width,
-        shared_width,
-        actions,
-        hidden,
-        max_episodes,
-        flags,
-    ] = a;
-    ChunkDims {
-        steps,
-        envs,
-        slots,
-        obs_width,
-        shared_width,
-        actions,
-        hidden,
-        max_episodes,
-        flags,
-    }
 }
 
 /// The learner's remote side, as `relform train --listen` configures it.
