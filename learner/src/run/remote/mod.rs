@@ -120,7 +120,7 @@ pub struct Credentials {
 
 impl Credentials {
     /// New credentials from the kernel's random source, written to `path` (readable by its
-    /// owner only); an existing file is not overwritten.
+    /// owner only; its directory made if missing); an existing file is not overwritten.
     pub fn create(path: &Path) -> anyhow::Result<Credentials> {
         use std::io::Write;
         use std::os::unix::fs::OpenOptionsExt;
@@ -133,6 +133,10 @@ impl Credentials {
             user: format!("relform-{}", hex(&random[..4])),
             password: hex(&random[4..]),
         };
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("creating {}", parent.display()))?;
+        }
         let mut file = std::fs::OpenOptions::new()
             .write(true)
             .create_new(true)
