@@ -295,6 +295,18 @@ impl Scene {
         ])
     }
 
+    /// A fresh learner and the host "far", once the host has delivered `chunks` chunks: (learner,
+    /// host, the host's log).
+    fn delivering(&self, chunks: u64) -> (Child, Child, PathBuf) {
+        let learner = self.fresh_learner();
+        let (host, host_log) = self.host("host.log");
+        let logs = [self.learner_log.as_path(), host_log.as_path()];
+        wait_until("the remote host delivers", LIMIT, &logs, || {
+            count(&self.run, "far", "chunks") >= chunks
+        });
+        (learner, host, host_log)
+    }
+
     fn host(&self, log: &str) -> (Child, PathBuf) {
         let log = self.dir.join(log);
         let endpoint = self.pair.endpoint();
@@ -326,12 +338,8 @@ fn a_link_down_for_5_s_training_goes_on_and_the_host_rejoins_without_gaps() {
     let Some(scene) = Scene::new("remote-link-down") else {
         return;
     };
-    let mut learner = scene.fresh_learner();
-    let (mut host, host_log) = scene.host("host.log");
+    let (mut learner, mut host, host_log) = scene.delivering(5);
     let logs = [scene.learner_log.as_path(), host_log.as_path()];
-    wait_until("the remote host delivers", LIMIT, &logs, || {
-        count(&scene.run, "far", "chunks") >= 5
-    });
 
     let before = metrics(&scene.run).len();
     scene.pair.set_host_link(false);
@@ -377,12 +385,8 @@ fn a_killed_bridge_is_noted_gone_and_rejoins_when_restarted() {
     let Some(scene) = Scene::new("remote-bridge-killed") else {
         return;
     };
-    let mut learner = scene.fresh_learner();
-    let (mut host, host_log) = scene.host("host.log");
+    let (mut learner, mut host, host_log) = scene.delivering(5);
     let logs = [scene.learner_log.as_path(), host_log.as_path()];
-    wait_until("the remote host delivers", LIMIT, &logs, || {
-        count(&scene.run, "far", "chunks") >= 5
-    });
     host.kill().unwrap();
     host.wait().unwrap();
     wait_until("the learner notes the host gone", LIMIT, &logs, || {
@@ -420,12 +424,8 @@ fn a_killed_learner_is_resumed_and_the_host_rejoins_the_resumed_run() {
     let Some(scene) = Scene::new("remote-learner-killed") else {
         return;
     };
-    let mut learner = scene.fresh_learner();
-    let (mut host, host_log) = scene.host("host.log");
+    let (mut learner, mut host, host_log) = scene.delivering(10);
     let logs = [scene.learner_log.as_path(), host_log.as_path()];
-    wait_until("a checkpoint with remote chunks", LIMIT, &logs, || {
-        count(&scene.run, "far", "chunks") >= 10
-    });
     learner.kill().unwrap();
     learner.wait().unwrap();
     let trained = metrics(&scene.run).len();

@@ -31,7 +31,7 @@ use shm_schema::wire::{self, ChunkEnvelope};
 
 use crate::run::launch::{ActorLaunch, SHUTDOWN_GRACE, run_id};
 use crate::run::remote::{
-    self, Ack, CONNECT_TRY, Credentials, JoinReply, JoinRequest, check_host_name, keys,
+    self, Ack, CONNECT_TRY, Credentials, JoinReply, JoinRequest, check_host_name, keys, zenoh_error,
 };
 use crate::run::transport::{ActorCommand, Transport, TransportSettings};
 
@@ -104,36 +104,34 @@ struct Bridge {
 
 impl Bridge {
     fn open(settings: HostSession, session: zenoh::Session) -> anyhow::Result<Bridge> {
-        let zenoh =
-            |what: &'static str| move |e: zenoh::Error| anyhow::anyhow!("Zenoh ({what}): {e}");
         // Latest only: a bridge that was busy needs the newest weights and control, no backlog.
         let weights = session
             .declare_subscriber(keys::WEIGHTS)
             .with(RingChannel::new(1))
             .wait()
-            .map_err(zenoh("subscribing to weights"))?;
+            .map_err(zenoh_error("subscribing to weights"))?;
         let control = session
             .declare_subscriber(keys::CONTROL)
             .with(RingChannel::new(1))
             .wait()
-            .map_err(zenoh("subscribing to control"))?;
+            .map_err(zenoh_error("subscribing to control"))?;
         let acks = session
             .declare_subscriber(keys::acks(&settings.host))
             .with(FifoChannel::new(4096))
             .wait()
-            .map_err(zenoh("subscribing to acknowledgements"))?;
+            .map_err(zenoh_error("subscribing to acknowledgements"))?;
         let learner = session
             .liveliness()
             .declare_subscriber(keys::LEARNER)
             .history(true)
             .with(FifoChannel::new(64))
             .wait()
-            .map_err(zenoh("watching the learner"))?;
+            .map_err(zenoh_error("watching the learner"))?;
         let token = session
             .liveliness()
             .declare_token(keys::host(&settings.host))
             .wait()
-            .map_err(zenoh("declaring the host's token"))?;
+            .map_err(zenoh_error("declaring the host's token"))?;
         let nanos = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64);
@@ -258,7 +256,7 @@ impl Bridge {
             .payload(serde_json::to_vec(&request)?)
             .timeout(CONNECT_TRY)
             .wait()
-            .map_err(|e| anyhow::anyhow!("Zenoh (joining): {e}"))?;
+            .map_err(zenoh_error("joining"))?;
         let Ok(reply) = replies.recv() else {
             tracing::warn!("the learner did not answer the join; trying again");
             return Ok(None);

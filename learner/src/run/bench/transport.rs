@@ -294,7 +294,7 @@ fn zenoh_pair(bytes: usize, actors: usize, args: &TransportBench) -> anyhow::Res
         .declare_subscriber("relform/bench/*")
         .with(zenoh::handlers::FifoChannel::new(BENCH_BUFFER * actors))
         .wait()
-        .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?;
+        .map_err(crate::run::remote::zenoh_error("subscribing"))?;
     let warm_up = seconds / 4.0;
     // Producers that must first connect get a few seconds more.
     let mut children = spawn_producers_with(
@@ -309,7 +309,7 @@ fn zenoh_pair(bytes: usize, actors: usize, args: &TransportBench) -> anyhow::Res
     // Start the clock at the first chunk: the producers' start-up is not the transport's.
     let first = subscriber
         .recv_timeout(Duration::from_secs(20))
-        .map_err(|e| anyhow::anyhow!("receiving: {e}"))?
+        .map_err(crate::run::remote::zenoh_error("receiving"))?
         .ok_or_else(|| anyhow::anyhow!("no Zenoh producer connected within 20 s"))?;
     let mut sink = consume(&first.payload().to_bytes());
     let start = Instant::now();
@@ -318,7 +318,7 @@ fn zenoh_pair(bytes: usize, actors: usize, args: &TransportBench) -> anyhow::Res
     while start.elapsed() < window.end {
         if let Some(sample) = subscriber
             .recv_timeout(Duration::from_millis(10))
-            .map_err(|e| anyhow::anyhow!("receiving: {e}"))?
+            .map_err(crate::run::remote::zenoh_error("receiving"))?
         {
             sink = sink.wrapping_add(consume(&sample.payload().to_bytes()));
             if window.contains(&start.elapsed()) {
@@ -458,7 +458,7 @@ pub fn producer(args: &Producer) -> anyhow::Result<()> {
                 .declare_publisher(key)
                 .congestion_control(zenoh::qos::CongestionControl::Block)
                 .wait()
-                .map_err(|e| anyhow::anyhow!("declaring the publisher: {e}"))?;
+                .map_err(crate::run::remote::zenoh_error("declaring the publisher"))?;
             while Instant::now() < deadline {
                 // A fresh buffer per chunk, as the bridge encodes each chunk into one.
                 if publisher.put(vec![k; args.bytes]).wait().is_err() {

@@ -30,47 +30,18 @@ fn check_endpoint(flag: &str, endpoint: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// What every relform session sets: no discovery of other Zenoh nodes (scouting), and the lease.
-fn base_config(mode: &str) -> anyhow::Result<zenoh::Config> {
+/// A session's configuration: what every relform session sets — no discovery of other Zenoh
+/// nodes (scouting), the lease — then `settings`, each a key and its JSON5 value.
+fn session_config(mode: &str, settings: Vec<(&str, String)>) -> anyhow::Result<zenoh::Config> {
     let mut config = zenoh::Config::default();
-    let lease = LEASE.as_millis().to_string();
-    for (key, value) in [
+    let common = [
         ("mode", format!("\"{mode}\"")),
         ("scouting/multicast/enabled", "false".into()),
         ("scouting/gossip/enabled", "false".into()),
-        ("transport/link/tx/lease", lease),
+        ("transport/link/tx/lease", LEASE.as_millis().to_string()),
         ("transport/link/tx/keep_alive", "4".into()),
-    ] {
-        config
-            .insert_json5(key, &value)
-            .map_err(|e| anyhow::anyhow!("Zenoh configuration {key} = {value}: {e}"))?;
-    }
-    Ok(config)
-}
-
-/// The learner's session: listens on `listen` (nowhere else), accepts only peers that log in
-/// with the credentials in `credentials`.
-pub fn learner_config(listen: &str, credentials: &Path) -> anyhow::Result<zenoh::Config> {
-    check_endpoint("--listen", listen)?;
-    let mine = Credentials::read(credentials)?;
-    // A router: the mode Zenoh's clients connect to.
-    let mut config = base_config("router")?;
-    for (key, value) in [
-        ("listen/endpoints", serde_json::to_string(&[listen])?),
-        ("connect/endpoints", "[]".into()),
-        (
-            "transport/auth/usrpwd/dictionary_file",
-            serde_json::to_string(&credentials.display().to_string())?,
-        ),
-        (
-            "transport/auth/usrpwd/user",
-            serde_json::to_string(&mine.user)?,
-        ),
-        (
-            "transport/auth/usrpwd/password",
-            serde_json::to_string(&mine.password)?,
-        ),
-    ] {
+    ];
+    for (key, value) in common.into_iter().chain(settings) {
         config
             .insert_json5(key, &value)
             .map_err(|e| anyhow::anyhow!("Zenoh configuration {key}: {e}"))?;
@@ -78,14 +49,9 @@ pub fn learner_config(listen: &str, credentials: &Path) -> anyhow::Result<zenoh:
     Ok(config)
 }
 
-/// An actor host's session: a client of the learner at `connect`, listening nowhere.
-pub fn host_config(connect: &str, credentials: &Credentials) -> anyhow::Result<zenoh::Config> {
-    check_endpoint("--connect", connect)?;
-    let mut config = base_config("client")?;
-    for (key, value) in [
-        ("connect/endpoints", serde_json::to_string(&[connect])?),
-        ("listen/endpoints", "[]".into()),
-        ("connect/timeout_ms", CONNECT_TRY.as_millis().to_string()),
+/// The settings that log a session in with `credentials`.
+fn login(credentials: &Credentials) -> anyhow::Result<[(&'static str, String); 2]> {
+    Ok([
         (
             "transport/auth/usrpwd/user",
             serde_json::to_string(&credentials.user)?,
@@ -94,12 +60,41 @@ pub fn host_config(connect: &str, credentials: &Credentials) -> anyhow::Result<z
             "transport/auth/usrpwd/password",
             serde_json::to_string(&credentials.password)?,
         ),
-    ] {
-        config
-            .insert_json5(key, &value)
-            .map_err(|e| anyhow::anyhow!("Zenoh configuration {key}: {e}"))?;
-    }
-    Ok(config)
+    ])
+}
+
+/// The learner's session: listens on `listen` (nowhere else), accepts only peers that log in
+/// with the credentials in `credentials`.
+pub fn learner_config(listen: &str, credentials: &Path) -> anyhow::Result<zenoh::Config> {
+    check_endpoint("--listen", listen)?;
+    let mut settings = vec![
+        ("listen/endpoints", serde_json::to_string(&[listen])?),
+        ("connect/endpoints", "[]".into()),
+        (
+            "transport/auth/usrpwd/dictionary_file",
+            serde_json::to_string(&credentials.display().to_string())?,
+        ),
+    ];
+    settings.extend(login(&Credentials::read(credentials)?)?);
+    // A router: the mode Zenoh's clients connect to.
+    session_config("router", settings)
+}
+
+/// An actor host's session: a client of the learner at `connect`, listening nowhere.
+pub fn host_config(connect: &str, credentials: &Credentials) -> anyhow::Result<zenoh::Config> {
+    check_endpoint("--connect", connect)?;
+    let mut settings = vec![
+        ("connect/endpoints", serde_json::to_string(&[connect])?),
+        ("listen/endpoints", "[]".into()),
+        ("connect/timeout_ms", CONNECT_TRY.as_millis().to_string()),
+    ];
+    settings.extend(login(credentials)?);
+    session_config("client", settings)
+}
+
+/// A Zenoh error as one of relform's, naming what was being done.
+pub fn zenoh_error(what: &'static str) -> impl FnOnce(zenoh::Error) -> anyhow::Error {
+    move |e| anyhow::anyhow!("Zenoh ({what}): {e}")
 }
 
 /// The learner's end: a Zenoh session listening for actor hosts.
@@ -134,13 +129,11 @@ impl RemoteActors {
         let session = zenoh::open(config)
             .wait()
             .map_err(|e| anyhow::anyhow!("listening on {}: {e}", settings.listen))?;
-        let zenoh =
-            |what: &'static str| move |e: zenoh::Error| anyhow::anyhow!("Zenoh ({what}): {e}");
         let joins = session
             .declare_queryable(keys::JOIN)
             .with(FifoChannel::new(64))
             .wait()
-            .map_err(zenoh("declaring the join queryable"))?;
+            .map_err(zenoh_error("declaring the join queryable"))?;
         // Room for every chunk the hosts may have unacknowledged, so that receiving never
         // blocks Zenoh's session (see the module's notes).
         let capacity = settings.slots * buffer_per_actor + 16;
@@ -148,18 +141,18 @@ impl RemoteActors {
             .declare_subscriber(keys::CHUNKS)
             .with(FifoChannel::new(capacity))
             .wait()
-            .map_err(zenoh("subscribing to chunks"))?;
+            .map_err(zenoh_error("subscribing to chunks"))?;
         let host_tokens = session
             .liveliness()
             .declare_subscriber(keys::HOSTS)
             .with(FifoChannel::new(256))
             .wait()
-            .map_err(zenoh("watching the hosts"))?;
+            .map_err(zenoh_error("watching the hosts"))?;
         let token = session
             .liveliness()
             .declare_token(keys::LEARNER)
             .wait()
-            .map_err(zenoh("declaring the learner's token"))?;
+            .map_err(zenoh_error("declaring the learner's token"))?;
         tracing::info!(
             listen = %settings.listen,
             remote_actors = settings.slots,

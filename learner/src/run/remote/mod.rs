@@ -41,7 +41,7 @@ use shm_schema::wire::AlignedBytes;
 #[cfg(feature = "remote")]
 mod link;
 #[cfg(feature = "remote")]
-pub use link::{RefusalLog, RemoteActors, host_config, learner_config, put};
+pub use link::{RefusalLog, RemoteActors, host_config, learner_config, put, zenoh_error};
 #[cfg(not(feature = "remote"))]
 mod unavailable;
 #[cfg(not(feature = "remote"))]
