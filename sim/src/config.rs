@@ -184,10 +184,10 @@ pub struct RewardConfig {
     /// α·p with p = r_navi up to v_c·Δt and 2·v_c·Δt − r_navi beyond it, so driving faster than
     /// cruise costs as much as driving as much slower, and the team keeps the headroom below
     /// v_max that a lagging agent needs to catch up. (A cap alone, paying nothing beyond
-    /// cruise, left the pentagon at 0.72 m/s: docs/RESULTS.md.) r_navi itself, the progress
-    /// that the statistics report, is unchanged. (default: none, the paper's eq. 3; our
-    /// addition.)
-    pub cruise_speed: Option<f32>,
+    /// cruise, left the pentagon at 0.72 m/s: docs/RESULTS.md.) `inf` pays r_navi itself at any
+    /// speed, the paper's eq. 3. r_navi itself, the progress that the statistics report, is
+    /// unchanged. (default: inf, the paper's eq. 3; our addition.)
+    pub cruise_speed: f32,
     /// What the reward's formation term pays for the normalized error E/G. (default:
     /// `normalized_error`, the paper's eq. 4.)
     pub formation_penalty: FormationPenalty,
@@ -443,19 +443,28 @@ impl Default for FormationConfig {
     }
 }
 
-impl Default for RewardConfig {
-    fn default() -> Self {
+impl RewardConfig {
+    /// The paper's reward: eq. 3 with α = 5 and β = 10 (§IV-C.3), the team's −E/G and each
+    /// agent's own progress r_navi,i (eq. 4) paid alike at any speed, shared by the team.
+    /// `configs/paper.toml` spells it out.
+    pub fn paper() -> Self {
         RewardConfig {
             alpha: 5.0,
             beta: 10.0,
             margins: CollisionMargins::default(),
             shared: true,
             navigation: NavigationTarget::Agent,
-            cruise_speed: None,
+            cruise_speed: f32::INFINITY,
             formation_penalty: FormationPenalty::NormalizedError,
             formation_credit: FormationCredit::Team,
             navigation_credit: NavigationCredit::Team,
         }
+    }
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig::paper()
     }
 }
 
@@ -772,15 +781,18 @@ impl SimConfig {
             "must be finite",
         )?;
         check(r.beta.is_finite(), "reward.beta", r.beta, "must be finite")?;
-        if let Some(v) = r.cruise_speed {
-            positive("reward.cruise_speed", v)?;
-            check(
-                c.scenario.task == Task::Formation,
-                "reward.cruise_speed",
-                v,
-                "pays the formation task's progress; scenario.task = \"leader_follower\" pays for tracking its slot instead",
-            )?;
-        }
+        check(
+            r.cruise_speed > 0.0,
+            "reward.cruise_speed",
+            r.cruise_speed,
+            "must be > 0 (inf: progress paid alike at any speed, the paper's eq. 3)",
+        )?;
+        check(
+            r.cruise_speed == f32::INFINITY || c.scenario.task == Task::Formation,
+            "reward.cruise_speed",
+            r.cruise_speed,
+            "pays the formation task's progress; scenario.task = \"leader_follower\" pays for tracking its slot instead: set reward.cruise_speed = inf",
+        )?;
         check(
             r.formation_penalty == FormationPenalty::NormalizedError
                 || c.scenario.task == Task::Formation,

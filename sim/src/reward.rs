@@ -67,7 +67,7 @@ impl Reward {
         Reward {
             alpha: config.alpha,
             beta: config.beta,
-            cruise_step: config.cruise_speed.map_or(f32::INFINITY, |v| v * dt),
+            cruise_step: config.cruise_speed * dt,
             penalty: config.formation_penalty,
             credit: config.formation_credit,
         }
@@ -200,25 +200,21 @@ mod tests {
     use super::*;
 
     /// The paper's weights (α = 5, β = 10), decision steps of 0.5 s, and the given variants.
-    fn sut(
-        cruise_speed: Option<f32>,
-        penalty: FormationPenalty,
-        credit: FormationCredit,
-    ) -> Reward {
+    fn sut(cruise_speed: f32, penalty: FormationPenalty, credit: FormationCredit) -> Reward {
         let config = RewardConfig {
             alpha: 5.0,
             beta: 10.0,
             cruise_speed,
             formation_penalty: penalty,
             formation_credit: credit,
-            ..RewardConfig::default()
+            ..RewardConfig::paper()
         };
         Reward::new(&config, 0.5)
     }
 
     fn paper() -> Reward {
         sut(
-            None,
+            f32::INFINITY,
             FormationPenalty::NormalizedError,
             FormationCredit::Team,
         )
@@ -237,7 +233,7 @@ mod tests {
     fn the_root_penalty_pays_minus_the_root_and_still_reports_r_form() {
         // E/G = 1/4: −√(1/4) = −1/2; r_form stays −1/4.
         let sut = sut(
-            None,
+            f32::INFINITY,
             FormationPenalty::RootNormalizedError,
             FormationCredit::Team,
         );
@@ -252,7 +248,7 @@ mod tests {
         // n·e/G = (0.25, 0.5, 0, 0.25), paid as their negatives; r_form = −E/G = −0.25.
         let shares = [0.25, 0.5, 0.0, 0.25];
         let linear = sut(
-            None,
+            f32::INFINITY,
             FormationPenalty::NormalizedError,
             FormationCredit::OwnSlot,
         );
@@ -265,7 +261,7 @@ mod tests {
 
         // With the root penalty: −√0.25 = −0.5, −√0.5 = −0.70710677 (f32 of 1/√2), −√0 = 0.
         let root = sut(
-            None,
+            f32::INFINITY,
             FormationPenalty::RootNormalizedError,
             FormationCredit::OwnSlot,
         );
@@ -300,7 +296,7 @@ mod tests {
     fn cruise_speed_pays_most_at_one_cruise_step_and_as_much_less_beyond() {
         // v_c = 0.5 m/s, Δt = 0.5 s: a cruise step is 0.25 m.
         let sut = sut(
-            Some(0.5),
+            0.5,
             FormationPenalty::NormalizedError,
             FormationCredit::Team,
         );
@@ -330,7 +326,7 @@ mod tests {
         assert_eq!(paper().formation_task_total(0.0, 0.75, Some(0.5), 0.0), 2.5);
         // The cruise shaping applies to the own move: cruise step 0.25, 2·0.25 − 0.5 = 0 → 0.
         let cruise = sut(
-            Some(0.5),
+            0.5,
             FormationPenalty::NormalizedError,
             FormationCredit::Team,
         );

@@ -358,19 +358,19 @@ fn abreast_after_one_step(config: SimConfig) -> World {
 
 #[test]
 fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
-    let drive_one_step = |cruise_speed: Option<f32>| {
+    let drive_one_step = |cruise_speed: f32| {
         let mut config = SimConfig::default();
         config.reward.cruise_speed = cruise_speed;
         let world = abreast_after_one_step(config);
         (0..4).map(|i| world.reward(i)).collect::<Vec<_>>()
     };
-    let without_cruise = drive_one_step(None);
+    let without_cruise = drive_one_step(f32::INFINITY);
     let defaults = SimConfig::default().reward;
     let (alpha, beta) = (defaults.alpha, defaults.beta);
     // Cruise at 0.4 m/s, 0.04 m a step: the 0.06 m beyond it are taken back, so the step pays
     // 0.04 − 0.06. Cruise at 5 m/s, beyond v_max: all of the progress is paid.
     for (cruise, beyond_cruise) in [(0.4, true), (5.0, false)] {
-        let with_cruise = drive_one_step(Some(cruise));
+        let with_cruise = drive_one_step(cruise);
         for (i, (c, u)) in with_cruise.iter().zip(&without_cruise).enumerate() {
             assert!(u.navi > 0.09, "agent {i} drives: {}", u.navi);
             assert_eq!(
@@ -985,6 +985,11 @@ mod config_errors {
             e.contains("reward.cruise_speed") && e.contains("-0.6"),
             "{e}"
         );
+        let e = error_of("[reward]\ncruise_speed = nan\n");
+        assert!(
+            e.contains("reward.cruise_speed") && e.contains("NaN"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -993,6 +998,10 @@ mod config_errors {
         assert!(
             e.contains("reward.cruise_speed") && e.contains("leader_follower"),
             "{e}"
+        );
+        assert!(
+            e.contains("cruise_speed = inf"),
+            "says how to pay alike at any speed: {e}"
         );
     }
 

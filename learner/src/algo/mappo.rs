@@ -83,8 +83,11 @@ pub struct MappoConfig {
     pub linear_lr_decay: bool,
 }
 
-impl Default for MappoConfig {
-    fn default() -> Self {
+impl MappoConfig {
+    /// The MAPPO reference's updates in the particle world (10 epochs of one minibatch at a
+    /// constant learning rate), with the paper's Adam and PopArt: the setting the paper trained
+    /// with. `configs/train/paper.toml` spells out where it differs from the default.
+    pub fn reference() -> Self {
         MappoConfig {
             gamma: 0.99,
             gae_lambda: 0.95,
@@ -103,6 +106,12 @@ impl Default for MappoConfig {
             critic_warmup_iterations: 0,
             linear_lr_decay: false,
         }
+    }
+}
+
+impl Default for MappoConfig {
+    fn default() -> Self {
+        MappoConfig::reference()
     }
 }
 

@@ -23,14 +23,17 @@ use actors::rollout::TeacherPolicy;
 use candle_core::Tensor;
 
 use crate::algo::curriculum::Curriculum;
-use crate::algo::mappo::Mappo;
+use crate::algo::mappo::{Mappo, MappoConfig};
 use crate::algo::optim::Adam;
 use crate::algo::popart::{NormalizerState, ValueNormalization};
 use crate::run::config::RunConfig;
 use crate::run::transport::ActorCounts;
 
-/// Version of the checkpoint format.
-pub const FORMAT: u32 = 1;
+/// Version of the checkpoint format. Format 2 changed no layout, only what the run
+/// configuration's omitted keys mean: format 1 was written while the reward's defaults were the
+/// paper's and MAPPO's the reference's, and by versions that left out keys added since, so its
+/// configuration is read with those defaults where it is silent ([`with_format_1_defaults`]).
+pub const FORMAT: u32 = 2;
 /// The checkpoint's file name in a run directory.
 pub const FILE_NAME: &str = "checkpoint.safetensors";
 const METADATA_KEY: &str = "relform";
@@ -171,6 +174,44 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A format-1 checkpoint's run configuration with the defaults of its time written in where it
+/// is silent: the paper's reward ([`sim::config::RewardConfig::paper`]) and the MAPPO reference's
+/// updates ([`MappoConfig::reference`]).
+fn with_format_1_defaults(config_toml: &str) -> anyhow::Result<String> {
+    let mut config: toml::Table = toml::from_str(config_toml).context("its configuration")?;
+    let reward = toml::Table::try_from(sim::config::RewardConfig::paper())?;
+    let mappo = toml::Table::try_from(MappoConfig::reference())?;
+    for (defaults, path) in [(reward, &["sim", "reward"][..]), (mappo, &["mappo"][..])] {
+        let mut table = &mut config;
+        for &key in path {
+            table = table
+                .entry(key)
+                .or_insert_with(|| toml::Table::new().into())
+                .as_table_mut()
+                .with_context(|| {
+                    format!("its configuration: `{}` is not a table", path.join("."))
+                })?;
+        }
+        fill_missing(table, &defaults);
+    }
+    Ok(toml::to_string(&config)?)
+}
+
+/// Inserts every key of `defaults` that `table` lacks, into nested tables too.
+fn fill_missing(table: &mut toml::Table, defaults: &toml::Table) {
+    for (key, default) in defaults {
+        match (table.get_mut(key), default) {
+            (None, _) => {
+                table.insert(key.clone(), default.clone());
+            }
+            (Some(toml::Value::Table(inner)), toml::Value::Table(inner_defaults)) => {
+                fill_missing(inner, inner_defaults)
+            }
+            (Some(_), _) => {}
+        }
+    }
+}
+
 /// A checkpoint read back.
 pub struct Checkpoint {
     pub path: PathBuf,
@@ -205,17 +246,16 @@ impl Checkpoint {
                 )
             })?;
         let state: TrainerState = serde_json::from_str(json).with_context(what)?;
-        if state.format != FORMAT {
-            bail!(
-                "{}: format {}, this relform reads format {FORMAT}",
-                what(),
-                state.format
-            );
-        }
-        let config = RunConfig::from_toml(
-            &state.config_toml,
-            &format!("{} (its configuration)", what()),
-        )?;
+        let config_toml = match state.format {
+            1 => with_format_1_defaults(&state.config_toml).with_context(what)?,
+            FORMAT => state.config_toml.clone(),
+            other => bail!(
+                "{}: format {other}, this relform reads formats 1 to {FORMAT}",
+                what()
+            ),
+        };
+        let config =
+            RunConfig::from_toml(&config_toml, &format!("{} (its configuration)", what()))?;
         let mut tensors = HashMap::new();
         for (name, view) in file.tensors() {
             if view.dtype() != Dtype::F32 {
@@ -656,6 +696,65 @@ mod tests {
             .to_string();
         assert!(err.contains("policy export"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Writes `saved` as a checkpoint of `format` whose configuration is `config_toml`.
+    fn saved_as(saved: &Mappo, format: u32, config_toml: String, name: &str) -> PathBuf {
+        let sim = sim::SimConfig::default();
+        let mut state = state(&run_config(sim), saved);
+        state.format = format;
+        state.config_toml = config_toml;
+        let path = temp_dir(name).join(FILE_NAME);
+        save(&path, &saved.net, None, &state).unwrap();
+        path
+    }
+
+    #[test]
+    fn a_format_1_checkpoint_reads_the_keys_it_omits_as_the_defaults_of_its_time() {
+        // As the shipped models were written: the reward and MAPPO tables hold only some keys.
+        let saved = mappo(&sim::SimConfig::default(), 1);
+        let mut config: toml::Table =
+            toml::from_str(&run_config(sim::SimConfig::default()).to_toml().unwrap()).unwrap();
+        let reward = config["sim"]["reward"].as_table().unwrap().clone();
+        config["sim"].as_table_mut().unwrap().insert(
+            "reward".into(),
+            toml::toml! { alpha = 1.0 shared = false }.into(),
+        );
+        config["mappo"]
+            .as_table_mut()
+            .unwrap()
+            .remove("linear_lr_decay");
+        config["mappo"]
+            .as_table_mut()
+            .unwrap()
+            .remove("minibatches");
+        assert!(reward.len() > 2, "the full table has more keys: {reward:?}");
+        let sparse = toml::to_string(&config).unwrap();
+
+        let path = saved_as(&saved, 1, sparse.clone(), "format1");
+        let loaded = Checkpoint::load(&path).unwrap().config;
+        let paper = sim::config::RewardConfig::paper();
+        let expected = sim::config::RewardConfig {
+            alpha: 1.0,
+            shared: false,
+            ..paper
+        };
+        assert_eq!(loaded.sim.reward, expected);
+        assert_eq!(loaded.mappo, MappoConfig::reference());
+        std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+
+        // Format 2 means today's defaults where it is silent; other formats are refused.
+        let path = saved_as(&saved, FORMAT, sparse.clone(), "format2");
+        let loaded = Checkpoint::load(&path).unwrap().config;
+        assert_eq!(
+            loaded.sim.reward.cruise_speed,
+            sim::config::RewardConfig::default().cruise_speed
+        );
+        std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+        let path = saved_as(&saved, FORMAT + 1, sparse, "format3");
+        let err = format!("{:#}", Checkpoint::load(&path).err().unwrap());
+        assert!(err.contains(&format!("format {}", FORMAT + 1)), "{err}");
+        std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
     }
 
     #[test]

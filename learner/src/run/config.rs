@@ -340,6 +340,15 @@ mod tests {
         assert!(seen >= 1, "configs/train holds the training files");
     }
 
+    #[test]
+    fn the_paper_presets_spell_out_the_papers_reward_and_the_references_updates() {
+        let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let sim = SimConfig::from_file(&configs.join("paper.toml")).unwrap();
+        assert_eq!(sim.reward, sim::config::RewardConfig::paper());
+        let file = TrainFile::from_file(&configs.join("train/paper.toml")).unwrap();
+        assert_eq!(file.mappo, MappoConfig::reference());
+    }
+
     fn rollout(toml_text: &str) -> Result<RolloutConfig, String> {
         toml::from_str::<RolloutConfig>(toml_text).map_err(|e| e.to_string())
     }
