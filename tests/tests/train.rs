@@ -562,7 +562,7 @@ fn a_seed_trains_the_same_update_every_time_and_with_any_number_of_actors() {
     let training = dir.join("training.toml");
     std::fs::write(
         &training,
-        "[rollout]\nenvs = 16\nchunk_steps = 50\n[mappo]\nepochs = 2\n",
+        "[rollout]\nenvs = 16\nchunk_steps = 50\n[mappo]\nepochs = 2\nminibatches = 4\n",
     )
     .unwrap();
     let figures = [

@@ -505,7 +505,7 @@ impl Mappo {
             &device,
         )?;
 
-        // Time-major (L, sequences) layouts, sequences ordered (chunk, k, row).
+        // Time-major (L, sequences) layouts, sequences ordered (k, chunk, row).
         let layout = SequenceLayout {
             len,
             per_chunk,

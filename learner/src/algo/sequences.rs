@@ -23,14 +23,16 @@ pub(crate) struct SequenceLayout {
 impl SequenceLayout {
     /// Rows of `width` values from step-major chunk sections ((T or more) · rows · width each)
     /// to one (len · sequences, width) array: row t · sequences + s is step t of sequence s,
-    /// sequences numbered (chunk, k, row) for the k-th `len` steps of a chunk.
+    /// sequences numbered (k, chunk, row) for the k-th `len` steps of a chunk. Chunks come in
+    /// the order of their environments, so the numbering is the environments' whatever the
+    /// actors that stepped them: the same minibatches from the same seed with one actor or two.
     pub fn time_major(&self, sources: &[&[f32]], width: usize) -> Vec<f32> {
         let span = self.rows * width;
         let mut out = Vec::with_capacity(self.len * sources.len() * self.per_chunk * span);
         for t in 0..self.len {
-            for src in sources {
-                for k in 0..self.per_chunk {
-                    let at = (k * self.len + t) * span;
+            for k in 0..self.per_chunk {
+                let at = (k * self.len + t) * span;
+                for src in sources {
                     out.extend_from_slice(&src[at..at + span]);
                 }
             }
@@ -64,8 +66,8 @@ pub(crate) enum Network {
 }
 
 /// The start state of every sequence of `chunks` (each with its episode masks), of `len`
-/// steps, in the order [`SequenceLayout::time_major`] numbers them: for each chunk the stored
-/// state for k = 0, then the state after step kL − 1, recomputed.
+/// steps, in the order [`SequenceLayout::time_major`] numbers them: for k = 0 each chunk's
+/// stored state, then for each later k the state after step kL − 1, recomputed.
 pub(crate) fn start_states<'c, 'v: 'c>(
     net: &ActorCritic,
     network: Network,
@@ -73,7 +75,8 @@ pub(crate) fn start_states<'c, 'v: 'c>(
     len: usize,
     device: &Device,
 ) -> candle_core::Result<Vec<f32>> {
-    let mut out = Vec::new();
+    // by_k[k] holds the start states of every chunk's k-th sequences, chunk after chunk.
+    let mut by_k: Vec<Vec<f32>> = Vec::new();
     for (chunk, masks) in chunks {
         let d = chunk.header.dims;
         let (steps, rows, hidden) = (
@@ -89,8 +92,9 @@ pub(crate) fn start_states<'c, 'v: 'c>(
                 chunk.critic_hidden,
             ),
         };
-        out.extend_from_slice(stored);
         let per_chunk = steps / len;
+        by_k.resize_with(per_chunk.max(by_k.len()), Vec::new);
+        by_k[0].extend_from_slice(stored);
         if per_chunk > 1 {
             let mask = Tensor::from_slice(masks, (steps * rows, 1), device)?;
             let x = Tensor::from_slice(
@@ -103,11 +107,11 @@ pub(crate) fn start_states<'c, 'v: 'c>(
                 Network::Actor => net.actor_sequence(&x, &h, &mask, steps)?,
                 Network::Critic => net.critic_sequence(&x, &h, &mask, steps)?,
             };
-            for s in 1..per_chunk {
-                let after = states.narrow(0, (s * len - 1) * rows, rows)?;
-                out.extend(after.flatten_all()?.to_vec1::<f32>()?);
+            for (k, starts) in by_k.iter_mut().enumerate().take(per_chunk).skip(1) {
+                let after = states.narrow(0, (k * len - 1) * rows, rows)?;
+                starts.extend(after.flatten_all()?.to_vec1::<f32>()?);
             }
         }
     }
-    Ok(out)
+    Ok(by_k.concat())
 }
