@@ -32,7 +32,7 @@ use crate::run::transport::ActorCounts;
 /// Version of the checkpoint format. Format 2 changed no layout, only what the run
 /// configuration's omitted keys mean: format 1 was written while the reward's defaults were the
 /// paper's and MAPPO's the reference's, and by versions that left out keys added since, so its
-/// configuration is read with those defaults where it is silent ([`with_format_1_defaults`]).
+/// configuration is read with those defaults where it is silent ([`read_format_1_config`]).
 pub const FORMAT: u32 = 2;
 /// The checkpoint's file name in a run directory.
 pub const FILE_NAME: &str = "checkpoint.safetensors";
@@ -174,42 +174,77 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A format-1 checkpoint's run configuration with the defaults of its time written in where it
-/// is silent: the paper's reward ([`sim::config::RewardConfig::paper`]) and the MAPPO reference's
+/// A format-1 checkpoint's run configuration, read with the defaults of its time where it is
+/// silent: the paper's reward ([`sim::config::RewardConfig::paper`]) and the MAPPO reference's
 /// updates ([`MappoConfig::reference`]).
-fn with_format_1_defaults(config_toml: &str) -> anyhow::Result<String> {
-    let mut config: toml::Table = toml::from_str(config_toml).context("its configuration")?;
-    let reward = toml::Table::try_from(sim::config::RewardConfig::paper())?;
-    let mappo = toml::Table::try_from(MappoConfig::reference())?;
-    for (defaults, path) in [(reward, &["sim", "reward"][..]), (mappo, &["mappo"][..])] {
-        let mut table = &mut config;
-        for &key in path {
-            table = table
-                .entry(key)
-                .or_insert_with(|| toml::Table::new().into())
-                .as_table_mut()
-                .with_context(|| {
-                    format!("its configuration: `{}` is not a table", path.join("."))
-                })?;
-        }
-        fill_missing(table, &defaults);
-    }
-    Ok(toml::to_string(&config)?)
+fn read_format_1_config(config_toml: &str, origin: &str) -> anyhow::Result<RunConfig> {
+    let named: Named = toml::from_str(config_toml).context(origin.to_string())?;
+    let mut config: RunConfig = toml::from_str(config_toml).context(origin.to_string())?;
+    config.sim.reward = with_unnamed_keys_from(
+        &config.sim.reward,
+        &sim::config::RewardConfig::paper(),
+        named.table(&["sim", "reward"]),
+    )?;
+    config.mappo = with_unnamed_keys_from(
+        &config.mappo,
+        &MappoConfig::reference(),
+        named.table(&["mappo"]),
+    )?;
+    config.validate().context(origin.to_string())?;
+    Ok(config)
 }
 
-/// Inserts every key of `defaults` that `table` lacks, into nested tables too.
-fn fill_missing(table: &mut toml::Table, defaults: &toml::Table) {
-    for (key, default) in defaults {
-        match (table.get_mut(key), default) {
-            (None, _) => {
-                table.insert(key.clone(), default.clone());
+/// The keys a TOML document names, nested. Values other than tables are skipped unread: a
+/// `toml::Table` could not hold the u64 step counts beyond i64::MAX a configuration may carry.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Named {
+    Table(HashMap<String, Named>),
+    Value(serde::de::IgnoredAny),
+}
+
+impl Named {
+    fn table(&self, path: &[&str]) -> Option<&HashMap<String, Named>> {
+        path.iter()
+            .try_fold(self, |node, key| match node {
+                Named::Table(keys) => keys.get(*key),
+                Named::Value(_) => None,
+            })
+            .and_then(|node| match node {
+                Named::Table(keys) => Some(keys),
+                Named::Value(_) => None,
+            })
+    }
+}
+
+/// `read` with every key that the file did not name (`named`, nested) taken from `then`.
+fn with_unnamed_keys_from<T: Serialize + serde::de::DeserializeOwned>(
+    read: &T,
+    then: &T,
+    named: Option<&HashMap<String, Named>>,
+) -> anyhow::Result<T> {
+    fn overwrite(
+        read: &mut toml::Table,
+        then: &toml::Table,
+        named: Option<&HashMap<String, Named>>,
+    ) {
+        for (key, old) in then {
+            match (named.and_then(|n| n.get(key)), read.get_mut(key), old) {
+                (
+                    Some(Named::Table(inner_named)),
+                    Some(toml::Value::Table(inner)),
+                    toml::Value::Table(inner_old),
+                ) => overwrite(inner, inner_old, Some(inner_named)),
+                (Some(_), _, _) => {}
+                (None, _, _) => {
+                    read.insert(key.clone(), old.clone());
+                }
             }
-            (Some(toml::Value::Table(inner)), toml::Value::Table(inner_defaults)) => {
-                fill_missing(inner, inner_defaults)
-            }
-            (Some(_), _) => {}
         }
     }
+    let mut table = toml::Table::try_from(read)?;
+    overwrite(&mut table, &toml::Table::try_from(then)?, named);
+    Ok(table.try_into()?)
 }
 
 /// A checkpoint read back.
@@ -246,16 +281,15 @@ impl Checkpoint {
                 )
             })?;
         let state: TrainerState = serde_json::from_str(json).with_context(what)?;
-        let config_toml = match state.format {
-            1 => with_format_1_defaults(&state.config_toml).with_context(what)?,
-            FORMAT => state.config_toml.clone(),
+        let origin = format!("{} (its configuration)", what());
+        let config = match state.format {
+            1 => read_format_1_config(&state.config_toml, &origin)?,
+            FORMAT => RunConfig::from_toml(&state.config_toml, &origin)?,
             other => bail!(
                 "{}: format {other}, this relform reads formats 1 to {FORMAT}",
                 what()
             ),
         };
-        let config =
-            RunConfig::from_toml(&config_toml, &format!("{} (its configuration)", what()))?;
         let mut tensors = HashMap::new();
         for (name, view) in file.tensors() {
             if view.dtype() != Dtype::F32 {
