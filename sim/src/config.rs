@@ -163,7 +163,9 @@ pub struct FormationPreset {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RewardConfig {
-    /// α, the navigation weight in r = r_form + α r_navi + β r_avoid. (default: 5, paper §IV-C.3.)
+    /// α, the navigation weight in r = r_form + α r_navi + β r_avoid. (default: 2, ours, with the
+    /// cruise speed and the agents' own credit below — docs/experiments/one-recipe.md; the
+    /// paper's 5, §IV-C.3, is [`RewardConfig::paper`].)
     pub alpha: f32,
     /// β, the avoidance weight. (default: 10, paper §IV-C.3.)
     pub beta: f32,
@@ -171,14 +173,15 @@ pub struct RewardConfig {
     /// they overlap) is at most the margin.
     pub margins: CollisionMargins,
     /// Every agent learns from the team's reward, the mean of r_i over the active agents, rather
-    /// than its own. (default: true — the paper's eq. 3 is one r for the team, its R_avoid a sum
-    /// over all agents, and the MAPPO reference shares rewards in the particle world. With each
-    /// agent paid for its own progress r_navi,i, the one ahead loses by waiting for the others:
-    /// trained that way, the 4-agent team spread across its heading but never along it, and
-    /// E/G stalled at 0.25 for 1 M env steps.)
+    /// than its own. (default: false, each agent's own r_i, which the own-slot and own-move
+    /// credits below need. The paper's eq. 3 is one r for the team, its R_avoid a sum over all
+    /// agents, and the MAPPO reference shares rewards in the particle world: true. Unshared but
+    /// with each agent paid for its own progress r_navi,i, the one ahead loses by waiting for
+    /// the others: trained that way, the 4-agent team spread across its heading but never
+    /// along it, and E/G stalled at 0.25 for 1 M env steps.)
     pub shared: bool,
-    /// Whose distance D^t to the destination r_navi = D^{t−1} − D^t measures. (default: `agent`,
-    /// the paper's eq. 4.)
+    /// Whose distance D^t to the destination r_navi = D^{t−1} − D^t measures. (default:
+    /// `centroid`, ours; the paper's eq. 4: `agent`.)
     pub navigation: NavigationTarget,
     /// The speed v_c, m/s, at which progress pays most: the reward's navigation term becomes
     /// α·p with p = r_navi up to v_c·Δt and 2·v_c·Δt − r_navi beyond it, so driving faster than
@@ -186,15 +189,17 @@ pub struct RewardConfig {
     /// v_max that a lagging agent needs to catch up. (A cap alone, paying nothing beyond
     /// cruise, left the pentagon at 0.72 m/s: docs/RESULTS.md.) `inf` pays r_navi itself at any
     /// speed, the paper's eq. 3. r_navi itself, the progress that the statistics report, is
-    /// unchanged. (default: inf, the paper's eq. 3; our addition.)
+    /// unchanged. (default: 0.9, 90 % of the particle world's v_max; our addition. The
+    /// paper's: inf.)
     pub cruise_speed: f32,
     /// What the reward's formation term pays for the normalized error E/G. (default:
-    /// `normalized_error`, the paper's eq. 4.)
+    /// `root_normalized_error`, ours; the paper's eq. 4: `normalized_error`.)
     pub formation_penalty: FormationPenalty,
-    /// Whose deviation the reward's formation term measures. (default: `team`, the paper's
-    /// eq. 4.)
+    /// Whose deviation the reward's formation term measures. (default: `own_slot`, ours; the
+    /// paper's eq. 4: `team`.)
     pub formation_credit: FormationCredit,
-    /// Whose move the reward's navigation term pays for. (default: `team`, r_navi itself.)
+    /// Whose move the reward's navigation term pays for. (default: `own_move`, ours; the
+    /// paper's: `team`, r_navi itself.)
     pub navigation_credit: NavigationCredit,
 }
 
@@ -462,9 +467,23 @@ impl RewardConfig {
     }
 }
 
+/// relform's reward, the one recipe that holds the formation for 3, 4 and 5 agents
+/// (docs/experiments/one-recipe.md): the paper's eq. 3 with α = 2, progress paid most at
+/// 0.9 m/s, the formation paid as −√(E/G), and each agent credited with its own slot and its
+/// own move along the centroid's way.
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig::paper()
+        RewardConfig {
+            alpha: 2.0,
+            beta: 10.0,
+            margins: CollisionMargins::default(),
+            shared: false,
+            navigation: NavigationTarget::Centroid,
+            cruise_speed: 0.9,
+            formation_penalty: FormationPenalty::RootNormalizedError,
+            formation_credit: FormationCredit::OwnSlot,
+            navigation_credit: NavigationCredit::OwnMove,
+        }
     }
 }
 

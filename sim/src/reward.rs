@@ -10,11 +10,13 @@
 //! - r_avoid,i = −Σ_j 1(gap_ij ≤ δ_ij) over the other agents and the obstacles
 //!   ([`avoidance`]; the paper's R_avoid is the team's sum of these).
 //!
-//! The paper numbers eq. 3 and 4; r_navi and R_avoid are defined in the text after them.
-//! α = 5 and β = 10 by default (§IV-C.3).
+//! The paper numbers eq. 3 and 4; r_navi and R_avoid are defined in the text after them. The
+//! paper's α = 5 and β = 10 (§IV-C.3) with none of the variants below is
+//! [`RewardConfig::paper`]; relform's default is α = 2, β = 10 with all four of them
+//! ([`RewardConfig::default`]).
 //!
-//! Variants, each a `reward.*` key (ours, off by default; [`RewardParts::form`] and
-//! [`RewardParts::navi`] always report the paper's r_form and r_navi):
+//! Variants, each a `reward.*` key (ours; [`RewardParts::form`] and [`RewardParts::navi`]
+//! always report the paper's r_form and r_navi):
 //!
 //! - `cruise_speed` v_c: the navigation term pays α·p(x) with p(x) = x up to x = v_c·Δt and
 //!   2·v_c·Δt − x beyond it, so progress pays most at cruise speed;

@@ -77,11 +77,12 @@ fn a_truncated_episodes_final_state_stays_readable_after_the_reset() {
     assert_ne!(a.shared, b.shared, "the cut env shows its next episode");
     // The step's rewards by component belong to the finished episode, as its rewards do.
     assert_eq!(cut.reward_parts(), runs_on.reward_parts());
+    assert_eq!(a.rewards, b.rewards);
     let totals: Vec<f32> = cut.reward_parts().iter().map(|p| p.total).collect();
-    let team_mean = |env: usize| totals[env * 4..(env + 1) * 4].iter().sum::<f32>() / 4.0;
-    for (row, &r) in a.rewards.iter().enumerate() {
-        assert!((r - team_mean(row / 4)).abs() < 1e-6, "row {row}: {r}");
-    }
+    assert_eq!(
+        a.rewards, totals,
+        "each agent learns from its own reward by default"
+    );
 }
 
 #[test]

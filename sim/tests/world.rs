@@ -5,13 +5,22 @@ use std::f32::consts::PI;
 use std::sync::Arc;
 
 use sim::config::{
-    FormationCredit, FormationPenalty, NavigationCredit, NavigationTarget, ScheduledDisconnection,
-    SimConfig,
+    FormationCredit, FormationPenalty, NavigationCredit, NavigationTarget, RewardConfig,
+    ScheduledDisconnection, SimConfig,
 };
 use sim::controller::ObservationBuffers;
 use sim::kinematics::VehicleState;
 use sim::lidar::Circle;
 use sim::{Done, ObsLayout, StepBuffers, VecEnv, World, WorldParams};
+
+/// The paper's setting: these tests check the paper's equations, which relform's default reward
+/// reshapes (docs/SIM.md).
+fn paper_config() -> SimConfig {
+    SimConfig {
+        reward: RewardConfig::paper(),
+        ..SimConfig::default()
+    }
+}
 
 fn params(config: SimConfig) -> Arc<WorldParams> {
     Arc::new(WorldParams::new(config).expect("valid configuration"))
@@ -76,7 +85,7 @@ fn relative_observations_are_unchanged_when_the_world_is_rotated_and_translated(
             rays: 360,
             range: 2.0,
         },
-        ..SimConfig::default()
+        ..paper_config()
     };
     let p = params(config);
     let (vehicles, obstacles, destination) = scene();
@@ -131,7 +140,7 @@ fn relative_observations_are_unchanged_when_the_world_is_rotated_and_translated(
 
 #[test]
 fn observation_holds_range_and_bearing_in_the_agents_frame() {
-    let p = params(SimConfig::default());
+    let p = params(paper_config());
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
     let v = |x, y, theta| VehicleState {
         x,
@@ -179,7 +188,7 @@ fn observation_holds_range_and_bearing_in_the_agents_frame() {
 
 #[test]
 fn the_lidar_sees_other_agents_bodies() {
-    let p = params(SimConfig::default());
+    let p = params(paper_config());
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
     let v = |x, y, theta| VehicleState {
         x,
@@ -220,7 +229,7 @@ fn the_lidar_sees_other_agents_bodies() {
 
 #[test]
 fn rewards_follow_equations_three_to_five() {
-    let config = SimConfig::default();
+    let config = paper_config();
     let (alpha, beta) = (config.reward.alpha, config.reward.beta);
     let p = params(config);
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
@@ -259,7 +268,7 @@ fn rewards_follow_equations_three_to_five() {
 fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
     let v = at_rest;
     for shared in [true, false] {
-        let mut config = SimConfig::default();
+        let mut config = paper_config();
         config.reward.shared = shared;
         let mut world = World::new(params(config), 0, 1).unwrap();
         // Agents 0 and 1 collide; agent 2 stops while the others drive: totals differ.
@@ -286,7 +295,7 @@ fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
 #[test]
 fn centroid_navigation_pays_everyone_the_centroids_progress_and_nothing_for_a_disconnection() {
     let v = at_rest;
-    let mut config = SimConfig::default();
+    let mut config = paper_config();
     config.reward.navigation = sim::config::NavigationTarget::Centroid;
     config.disconnection.schedule = vec![ScheduledDisconnection { step: 2, agent: 3 }];
     let mut world = World::new(params(config), 0, 1).unwrap();
@@ -359,13 +368,13 @@ fn abreast_after_one_step(config: SimConfig) -> World {
 #[test]
 fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
     let drive_one_step = |cruise_speed: f32| {
-        let mut config = SimConfig::default();
+        let mut config = paper_config();
         config.reward.cruise_speed = cruise_speed;
         let world = abreast_after_one_step(config);
         (0..4).map(|i| world.reward(i)).collect::<Vec<_>>()
     };
     let without_cruise = drive_one_step(f32::INFINITY);
-    let defaults = SimConfig::default().reward;
+    let defaults = paper_config().reward;
     let (alpha, beta) = (defaults.alpha, defaults.beta);
     // Cruise at 0.4 m/s, 0.04 m a step: the 0.06 m beyond it are taken back, so the step pays
     // 0.04 − 0.06. Cruise at 5 m/s, beyond v_max: all of the progress is paid.
@@ -398,7 +407,7 @@ fn the_root_formation_penalty_pays_the_root_of_the_error_and_reports_r_form() {
     // A line and not the square: E/G is well away from 0 and 1, where the root and the error
     // itself would agree.
     let one_step = |penalty: FormationPenalty| {
-        let mut config = SimConfig::default();
+        let mut config = paper_config();
         config.reward.formation_penalty = penalty;
         let world = abreast_after_one_step(config);
         let error = world.normalized_formation_error() as f32;
@@ -407,7 +416,7 @@ fn the_root_formation_penalty_pays_the_root_of_the_error_and_reports_r_form() {
     let (paper, error) = one_step(FormationPenalty::NormalizedError);
     let (root, _) = one_step(FormationPenalty::RootNormalizedError);
     assert!(error > 0.05 && error < 0.95, "E/G {error}");
-    let defaults = SimConfig::default().reward;
+    let defaults = paper_config().reward;
     for (i, (r, p)) in root.iter().zip(&paper).enumerate() {
         assert_eq!(
             (r.form, r.navi, r.avoid),
@@ -434,7 +443,7 @@ fn own_slot_credit_pays_each_agent_for_its_distance_to_its_fitted_slot() {
         FormationPenalty::NormalizedError,
         FormationPenalty::RootNormalizedError,
     ] {
-        let mut config = SimConfig::default();
+        let mut config = paper_config();
         config.reward.formation_penalty = penalty;
         config.reward.formation_credit = FormationCredit::OwnSlot;
         config.reward.shared = false;
@@ -443,7 +452,7 @@ fn own_slot_credit_pays_each_agent_for_its_distance_to_its_fitted_slot() {
         let centres: Vec<[f64; 2]> = (0..4).map(|i| world.centre(i).map(f64::from)).collect();
         let fit = ideal.fit(&centres, world.params().error_options);
         let error = world.normalized_formation_error();
-        let defaults = SimConfig::default().reward;
+        let defaults = paper_config().reward;
         let mut own_errors = Vec::new();
         for (i, ([x, y], [sx, sy])) in centres.iter().zip(&fit.slots).enumerate() {
             let r = world.reward(i);
@@ -473,7 +482,7 @@ fn own_slot_credit_pays_each_agent_for_its_distance_to_its_fitted_slot() {
 
 #[test]
 fn own_move_credit_pays_each_agent_for_its_own_move_along_the_centroids_way() {
-    let mut config = SimConfig::default();
+    let mut config = paper_config();
     config.reward.navigation = NavigationTarget::Centroid;
     config.reward.navigation_credit = NavigationCredit::OwnMove;
     config.reward.shared = false;
@@ -482,7 +491,7 @@ fn own_move_credit_pays_each_agent_for_its_own_move_along_the_centroids_way() {
     let before: Vec<[f32; 2]> = (0..4).map(|i| world.centre(i)).collect();
     // Agent 2 stays while the others drive.
     world.step(&[1, 1, 0, 1], 0).unwrap();
-    let defaults = SimConfig::default().reward;
+    let defaults = paper_config().reward;
     let mut moves = Vec::new();
     for (i, b) in before.iter().enumerate() {
         let r = world.reward(i);
@@ -524,7 +533,7 @@ fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
         observation: sim::config::ObservationConfig {
             neighbour_order: order,
         },
-        ..SimConfig::default()
+        ..paper_config()
     };
     let rows = |order| {
         let p = params(with_order(order));
@@ -567,7 +576,7 @@ fn scheduled_disconnection_masks_the_agent_and_switches_the_ideal_formation() {
             ],
             ..Default::default()
         },
-        ..SimConfig::default()
+        ..paper_config()
     };
     let p = params(config);
     let mut world = World::new(Arc::clone(&p), 0, 7).unwrap();
@@ -680,7 +689,7 @@ fn same_seed_gives_the_same_trajectory_whatever_the_thread_count() {
             bearing_noise_std: 0.03,
             link_dropout: 0.1,
         },
-        ..SimConfig::default()
+        ..paper_config()
     };
     let one = run_vec_env(1, &config, 120);
     let two = run_vec_env(2, &config, 120);
@@ -703,7 +712,7 @@ fn every_slot_of_the_output_buffers_is_written() {
     let config = SimConfig {
         agents: 3,
         max_agents: Some(5),
-        ..SimConfig::default()
+        ..paper_config()
     };
     let Run {
         obs,
@@ -727,7 +736,7 @@ fn every_slot_of_the_output_buffers_is_written() {
 
 #[test]
 fn a_bad_action_is_an_error_naming_env_agent_and_value_and_nothing_moves() {
-    let p = params(SimConfig::default());
+    let p = params(paper_config());
     let mut env = VecEnv::new(p, 3, 0, 5, 1).unwrap();
     let (o, s, r, d) = env.buffer_lengths();
     let (mut obs, mut shared, mut rewards, mut active, mut dones) = (
@@ -758,7 +767,7 @@ fn a_bad_action_is_an_error_naming_env_agent_and_value_and_nothing_moves() {
 
 #[test]
 fn a_buffer_of_the_wrong_length_is_an_error_naming_it() {
-    let p = params(SimConfig::default());
+    let p = params(paper_config());
     let mut env = VecEnv::new(p, 2, 0, 5, 1).unwrap();
     let (o, s, r, d) = env.buffer_lengths();
     let (mut obs, mut shared, mut rewards, mut active, mut dones) = (
@@ -784,7 +793,7 @@ fn a_buffer_of_the_wrong_length_is_an_error_naming_it() {
 
 #[test]
 fn obstacles_follow_the_curriculum_density_over_the_area_clear_of_spawn_and_goal() {
-    let config = SimConfig::default();
+    let config = paper_config();
     let s = config.scenario.clone();
     let p = params(config.clone());
     for level in 0..5 {
@@ -832,7 +841,7 @@ fn obstacles_follow_the_curriculum_density_over_the_area_clear_of_spawn_and_goal
 
 /// The default world, in which a crashed vehicle freezes.
 fn freezing_world() -> World {
-    let mut config = SimConfig::default();
+    let mut config = paper_config();
     config.vehicle.on_collision = sim::config::CollisionResponse::Freeze;
     World::new(params(config), 0, 1).unwrap()
 }
@@ -902,6 +911,27 @@ mod config_errors {
             .unwrap_err()
             .to_string()
     }
+
+    /// The paper's forms of the reward terms, relform's defaults reshape them; a leader-follower
+    /// configuration must name them.
+    const PAPER_FORMS: &str = "shared = true\nnavigation = \"agent\"\ncruise_speed = inf\nformation_penalty = \"normalized_error\"\nformation_credit = \"team\"\nnavigation_credit = \"team\"\n";
+
+    /// `[reward]` with the paper's forms, where `changes` (TOML lines) override them, then
+    /// `rest`.
+    fn reward_table(changes: &str, rest: &str) -> String {
+        let changed: Vec<&str> = changes
+            .lines()
+            .map(|l| l.split(" =").next().unwrap())
+            .collect();
+        let kept: String = PAPER_FORMS
+            .lines()
+            .filter(|l| !changed.contains(&l.split(" =").next().unwrap()))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        format!("[reward]\n{changes}{kept}{rest}")
+    }
+
+    const FOLLOWER: &str = "[scenario]\ntask = \"leader_follower\"\n";
 
     #[test]
     fn values_that_would_exhaust_memory_or_time_are_refused_by_name() {
@@ -994,7 +1024,7 @@ mod config_errors {
 
     #[test]
     fn a_cruise_speed_in_the_leader_follower_task_is_refused() {
-        let e = error_of("[reward]\ncruise_speed = 0.6\n[scenario]\ntask = \"leader_follower\"\n");
+        let e = error_of(&reward_table("cruise_speed = 0.6\n", FOLLOWER));
         assert!(
             e.contains("reward.cruise_speed") && e.contains("leader_follower"),
             "{e}"
@@ -1007,9 +1037,10 @@ mod config_errors {
 
     #[test]
     fn a_root_formation_penalty_in_the_leader_follower_task_is_refused() {
-        let e = error_of(
-            "[reward]\nformation_penalty = \"root_normalized_error\"\n[scenario]\ntask = \"leader_follower\"\n",
-        );
+        let e = error_of(&reward_table(
+            "formation_penalty = \"root_normalized_error\"\n",
+            FOLLOWER,
+        ));
         assert!(
             e.contains("reward.formation_penalty") && e.contains("leader_follower"),
             "{e}"
@@ -1018,14 +1049,15 @@ mod config_errors {
 
     #[test]
     fn own_slot_credit_with_shared_rewards_or_in_the_leader_follower_task_is_refused() {
-        let shared = error_of("[reward]\nformation_credit = \"own_slot\"\n");
+        let shared = error_of(&reward_table("formation_credit = \"own_slot\"\n", ""));
         assert!(
             shared.contains("reward.formation_credit") && shared.contains("reward.shared = false"),
             "{shared}"
         );
-        let follower = error_of(
-            "[reward]\nformation_credit = \"own_slot\"\nshared = false\n[scenario]\ntask = \"leader_follower\"\n",
-        );
+        let follower = error_of(&reward_table(
+            "formation_credit = \"own_slot\"\nshared = false\n",
+            FOLLOWER,
+        ));
         assert!(
             follower.contains("reward.formation_credit") && follower.contains("leader_follower"),
             "{follower}"
@@ -1034,13 +1066,18 @@ mod config_errors {
 
     #[test]
     fn own_move_credit_needs_centroid_navigation_and_individual_rewards() {
-        let agent = error_of("[reward]\nnavigation_credit = \"own_move\"\nshared = false\n");
+        let agent = error_of(&reward_table(
+            "navigation_credit = \"own_move\"\nshared = false\n",
+            "",
+        ));
         assert!(
             agent.contains("reward.navigation_credit") && agent.contains("centroid"),
             "{agent}"
         );
-        let shared =
-            error_of("[reward]\nnavigation_credit = \"own_move\"\nnavigation = \"centroid\"\n");
+        let shared = error_of(&reward_table(
+            "navigation_credit = \"own_move\"\nnavigation = \"centroid\"\n",
+            "",
+        ));
         assert!(
             shared.contains("reward.navigation_credit") && shared.contains("reward.shared = false"),
             "{shared}"
@@ -1072,7 +1109,7 @@ mod config_errors {
 /// slots are the agents themselves, and a leader that leaves the centroid along +x.
 #[test]
 fn a_follower_tracks_its_fitted_slot_carried_by_the_leader() {
-    let mut config = SimConfig::default();
+    let mut config = paper_config();
     config.scenario.task = sim::config::Task::LeaderFollower;
     config.scenario.episode_length = 10_000;
     let (alpha, speed, dt) = (

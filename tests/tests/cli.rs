@@ -65,7 +65,7 @@ mod sim {
         for key in ["wheelbase", "v_max", "steer_max", "dt", "substeps"] {
             assert!(e["kinematics"][key].is_number(), "kinematics lacks `{key}`");
         }
-        assert_eq!(e["navigation"], "agent");
+        assert_eq!(e["navigation"], "centroid", "the default reward's r_navi");
         assert_eq!(e["seed"], 11);
         assert_eq!(e["level"], 2);
         assert_eq!(e["ideal"].as_array().unwrap().len(), 5);

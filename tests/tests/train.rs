@@ -286,14 +286,14 @@ fn a_run_killed_between_checkpoints_resumes_where_its_checkpoint_left_off() {
         after.state.agent_steps,
         before.state.agent_steps + 3 * 800 * 3
     );
-    // 4 epochs × 1 minibatch per iteration, for each network's optimizer.
+    // 4 epochs × 4 minibatches (the default) per iteration, for each network's optimizer.
     assert_eq!(
         after.state.adam_steps_actor,
-        before.state.adam_steps_actor + 3 * 4
+        before.state.adam_steps_actor + 3 * 4 * 4
     );
     assert_eq!(
         after.state.adam_steps_critic,
-        before.state.adam_steps_critic + 3 * 4
+        before.state.adam_steps_critic + 3 * 4 * 4
     );
     assert_eq!(after.state.curriculum.level, 1);
     assert_eq!(

@@ -56,7 +56,8 @@ pub struct MappoConfig {
     pub value_loss_coef: f32,
     /// PPO epochs per batch. (default 10: reference's MPE setting.)
     pub epochs: usize,
-    /// Minibatches per epoch. (default 1: reference's MPE setting.)
+    /// Minibatches per epoch. (default 4, ours: docs/experiments/pentagon.md; the reference's
+    /// MPE setting: 1.)
     pub minibatches: usize,
     /// Global gradient-norm clip, per network. (default 10: reference.)
     pub max_grad_norm: f64,
@@ -79,7 +80,9 @@ pub struct MappoConfig {
     pub critic_warmup_iterations: u64,
     /// Both learning rates fall linearly from `adam.lr` at the run's start to 0 at its
     /// `total_env_steps` (the reference's `use_linear_lr_decay`), set before each update from
-    /// the env steps already trained. (default false: reference.)
+    /// the env steps already trained. (default true, ours: the large steps early learn the
+    /// task, the small steps late tighten the formation — docs/experiments/pentagon.md; the
+    /// reference's: false.)
     pub linear_lr_decay: bool,
 }
 
@@ -109,9 +112,15 @@ impl MappoConfig {
     }
 }
 
+/// relform's updates: the reference's, in four minibatches, with the learning rates falling to
+/// 0 over the run.
 impl Default for MappoConfig {
     fn default() -> Self {
-        MappoConfig::reference()
+        MappoConfig {
+            minibatches: 4,
+            linear_lr_decay: true,
+            ..MappoConfig::reference()
+        }
     }
 }
 
@@ -934,7 +943,7 @@ mod tests {
             MappoConfig {
                 epochs: 2,
                 per_agent_policies: per_agent,
-                ..MappoConfig::default()
+                ..MappoConfig::reference()
             },
             net,
         )
@@ -1134,7 +1143,11 @@ mod tests {
     fn the_linear_decay_scales_both_learning_rates_by_what_is_left_of_the_run() {
         let (mut mappo, mut collector) = setup(10, false);
         let lr = mappo.config.adam.lr;
-        assert_eq!(mappo.schedule_learning_rate(0.75), lr, "off by default");
+        assert_eq!(
+            mappo.schedule_learning_rate(0.75),
+            lr,
+            "off in the reference's updates"
+        );
         mappo.config.linear_lr_decay = true;
         assert_eq!(mappo.schedule_learning_rate(0.0), lr);
         assert_eq!(mappo.schedule_learning_rate(0.75), lr * 0.25);

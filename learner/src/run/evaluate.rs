@@ -227,6 +227,11 @@ fn prepare(
             // How the policy perceives is the policy's: its leader speed and neighbour order.
             sim.scenario.leader_speed = trained.scenario.leader_speed;
             sim.observation = trained.observation.clone();
+            if spec.task() == Task::LeaderFollower {
+                // The follower's reward as it was trained: the formation task's forms of the
+                // terms, which a scenario may shape, do not apply to tracking (sim/src/reward.rs).
+                sim.reward = trained.reward.clone();
+            }
             // The scenario's own network shape first, so a mismatch names the tensor too.
             crate::run::checkpoint::network_for(&sim, ckpt.config.mappo.per_agent_policies, 0)
                 .and_then(|fresh| ckpt.load_params(&fresh.params))
