@@ -75,10 +75,10 @@ def test_episode_statistics_sum_the_steps_rewards_and_components():
     assert [r["env"] for r in episodes] == [0, 1, 0, 1]
 
 
-def test_the_reward_is_the_team_mean_of_equation_three():
-    # The default scenario is the paper's eq. 3: r_i = r_form + α·r_navi,i + β·r_avoid,i, and
+def test_the_papers_reward_is_the_team_mean_of_equation_three(repo):
+    # configs/paper.toml is the paper's eq. 3: r_i = r_form + α·r_navi,i + β·r_avoid,i, and
     # every agent learns from the team's mean (`reward.shared`).
-    env = relform.VecEnv(num_envs=3, seed=2, level=2)
+    env = relform.VecEnv(config=repo / "configs" / "paper.toml", num_envs=3, seed=2, level=2)
     env.reset()
     alpha, beta = env.config["reward"]["alpha"], env.config["reward"]["beta"]
     assert (alpha, beta) == (5.0, 10.0)
