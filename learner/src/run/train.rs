@@ -37,8 +37,10 @@ use crate::run::lock::RunDirLock;
 use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
 use crate::run::transport::{ActorCounts, Transport, TransportError, TransportStats};
 
-/// The default budget of `relform train`.
-pub const DEFAULT_TOTAL_ENV_STEPS: u64 = 10_000_000;
+/// The default budget of `relform train`: what the default recipe needs to go through the
+/// curriculum (level 4 at 2.3 M env steps, then its learning rate falls to 0 there;
+/// docs/RESULTS.md, "Main job").
+pub const DEFAULT_TOTAL_ENV_STEPS: u64 = 4_000_000;
 /// The default checkpoint cadence, in iterations.
 pub const DEFAULT_CHECKPOINT_EVERY: u64 = 10;
 
