@@ -912,23 +912,14 @@ mod config_errors {
             .to_string()
     }
 
-    /// The paper's forms of the reward terms, relform's defaults reshape them; a leader-follower
-    /// configuration must name them.
-    const PAPER_FORMS: &str = "shared = true\nnavigation = \"agent\"\ncruise_speed = inf\nformation_penalty = \"normalized_error\"\nformation_credit = \"team\"\nnavigation_credit = \"team\"\n";
-
-    /// `[reward]` with the paper's forms, where `changes` (TOML lines) override them, then
-    /// `rest`.
+    /// `[reward]` with the paper's reward (`RewardConfig::paper`) where the TOML lines `changes`
+    /// do not override it, then `rest`: relform's defaults reshape the terms, and a
+    /// leader-follower configuration must name the paper's forms.
     fn reward_table(changes: &str, rest: &str) -> String {
-        let changed: Vec<&str> = changes
-            .lines()
-            .map(|l| l.split(" =").next().unwrap())
-            .collect();
-        let kept: String = PAPER_FORMS
-            .lines()
-            .filter(|l| !changed.contains(&l.split(" =").next().unwrap()))
-            .map(|l| format!("{l}\n"))
-            .collect();
-        format!("[reward]\n{changes}{kept}{rest}")
+        let mut reward = toml::Table::try_from(sim::config::RewardConfig::paper()).unwrap();
+        reward.extend(toml::from_str::<toml::Table>(changes).unwrap());
+        let table = toml::Table::from_iter([("reward".to_string(), reward.into())]);
+        format!("{}{rest}", toml::to_string(&table).unwrap())
     }
 
     const FOLLOWER: &str = "[scenario]\ntask = \"leader_follower\"\n";
