@@ -183,15 +183,17 @@ pub struct RewardConfig {
     /// Whose distance D^t to the destination r_navi = D^{t−1} − D^t measures. (default:
     /// `centroid`, ours; the paper's eq. 4: `agent`.)
     pub navigation: NavigationTarget,
-    /// The speed v_c, m/s, at which progress pays most: the reward's navigation term becomes
-    /// α·p with p = r_navi up to v_c·Δt and 2·v_c·Δt − r_navi beyond it, so driving faster than
-    /// cruise costs as much as driving as much slower, and the team keeps the headroom below
-    /// v_max that a lagging agent needs to catch up. (A cap alone, paying nothing beyond
-    /// cruise, left the pentagon at 0.72 m/s: docs/RESULTS.md.) `inf` pays r_navi itself at any
-    /// speed, the paper's eq. 3. r_navi itself, the progress that the statistics report, is
-    /// unchanged. (default: 0.9, 90 % of the particle world's v_max; our addition. The
-    /// paper's: inf.)
-    pub cruise_speed: f32,
+    /// The speed v_c at which progress pays most, as a fraction of `vehicle.v_max` (v_c =
+    /// cruise_fraction · v_max, so one value serves every vehicle): the reward's navigation
+    /// term becomes α·p with p = r_navi up to v_c·Δt and 2·v_c·Δt − r_navi beyond it, so driving
+    /// faster than cruise costs as much as driving as much slower, and the team keeps the
+    /// headroom below v_max that a lagging agent needs to catch up. (A cap alone, paying
+    /// nothing beyond cruise, left the pentagon at 0.72 m/s: docs/RESULTS.md.) `inf` pays r_navi
+    /// itself at any speed, the paper's eq. 3; a fraction above 1 would put the peak out of
+    /// reach and is refused. r_navi itself, the progress that the statistics report, is
+    /// unchanged. (default: 0.9 — 0.9 m/s in the particle world, 0.32 m/s for MVE's cars; our
+    /// addition. The paper's: inf.)
+    pub cruise_fraction: f32,
     /// What the reward's formation term pays for the normalized error E/G. (default:
     /// `root_normalized_error`, ours; the paper's eq. 4: `normalized_error`.)
     pub formation_penalty: FormationPenalty,
@@ -459,7 +461,7 @@ impl RewardConfig {
             margins: CollisionMargins::default(),
             shared: true,
             navigation: NavigationTarget::Agent,
-            cruise_speed: f32::INFINITY,
+            cruise_fraction: f32::INFINITY,
             formation_penalty: FormationPenalty::NormalizedError,
             formation_credit: FormationCredit::Team,
             navigation_credit: NavigationCredit::Team,
@@ -469,7 +471,7 @@ impl RewardConfig {
 
 /// relform's reward, the one recipe that holds the formation for 3, 4 and 5 agents
 /// (docs/experiments/one-recipe.md): the paper's eq. 3 with α = 2, progress paid most at
-/// 0.9 m/s, the formation paid as −√(E/G), and each agent credited with its own slot and its
+/// 90 % of v_max, the formation paid as −√(E/G), and each agent credited with its own slot and its
 /// own move along the centroid's way.
 impl Default for RewardConfig {
     fn default() -> Self {
@@ -479,7 +481,7 @@ impl Default for RewardConfig {
             margins: CollisionMargins::default(),
             shared: false,
             navigation: NavigationTarget::Centroid,
-            cruise_speed: 0.9,
+            cruise_fraction: 0.9,
             formation_penalty: FormationPenalty::RootNormalizedError,
             formation_credit: FormationCredit::OwnSlot,
             navigation_credit: NavigationCredit::OwnMove,
@@ -801,16 +803,17 @@ impl SimConfig {
         )?;
         check(r.beta.is_finite(), "reward.beta", r.beta, "must be finite")?;
         check(
-            r.cruise_speed > 0.0,
-            "reward.cruise_speed",
-            r.cruise_speed,
-            "must be > 0 (inf: progress paid alike at any speed, the paper's eq. 3)",
+            r.cruise_fraction > 0.0
+                && (r.cruise_fraction <= 1.0 || r.cruise_fraction == f32::INFINITY),
+            "reward.cruise_fraction",
+            r.cruise_fraction,
+            "must be in (0, 1], a fraction of vehicle.v_max, or inf (progress paid alike at any speed, the paper's eq. 3)",
         )?;
         check(
-            r.cruise_speed == f32::INFINITY || c.scenario.task == Task::Formation,
-            "reward.cruise_speed",
-            r.cruise_speed,
-            "pays the formation task's progress; scenario.task = \"leader_follower\" pays for tracking its slot instead: set reward.cruise_speed = inf",
+            r.cruise_fraction == f32::INFINITY || c.scenario.task == Task::Formation,
+            "reward.cruise_fraction",
+            r.cruise_fraction,
+            "pays the formation task's progress; scenario.task = \"leader_follower\" pays for tracking its slot instead: set reward.cruise_fraction = inf",
         )?;
         check(
             r.formation_penalty == FormationPenalty::NormalizedError

@@ -18,8 +18,8 @@
 //! Variants, each a `reward.*` key (ours; [`RewardParts::form`] and [`RewardParts::navi`]
 //! always report the paper's r_form and r_navi):
 //!
-//! - `cruise_speed` v_c: the navigation term pays α·p(x) with p(x) = x up to x = v_c·Δt and
-//!   2·v_c·Δt − x beyond it, so progress pays most at cruise speed;
+//! - `cruise_fraction` f: the navigation term pays α·p(x) with p(x) = x up to x = v_c·Δt and
+//!   2·v_c·Δt − x beyond it, v_c = f·v_max, so progress pays most at cruise speed;
 //! - `formation_penalty = "root_normalized_error"`: the formation term pays −√(E/G) instead of
 //!   −E/G;
 //! - `formation_credit = "own_slot"`: agent i's formation term measures n·e_i/G instead of E/G,
@@ -34,7 +34,7 @@
 //! leader: r_i = −d_i²/G(q) + α·(d_i^{t−1} − d_i^t) + β·r_avoid,i, d_i the distance to the
 //! target.
 
-use crate::config::{FormationCredit, FormationPenalty, RewardConfig};
+use crate::config::{FormationCredit, FormationPenalty, RewardConfig, VehicleConfig};
 
 /// The reward of one agent in one step, by component (paper eq. 3).
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
@@ -46,7 +46,7 @@ pub struct RewardParts {
     /// r_avoid = −(collisions this step).
     pub avoid: f32,
     /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
-    /// paid most at `reward.cruise_speed` and credited as `reward.navigation_credit` says, r_form
+    /// paid most at `reward.cruise_fraction` of v_max and credited as `reward.navigation_credit` says, r_form
     /// as `reward.formation_penalty` and `reward.formation_credit` shape it), the tracking
     /// reward in the leader-follower task (module docs).
     pub total: f32,
@@ -64,12 +64,12 @@ pub struct Reward {
 }
 
 impl Reward {
-    /// The reward `config` describes, for decision steps of `dt` seconds.
-    pub fn new(config: &RewardConfig, dt: f32) -> Self {
+    /// The reward `config` describes, for `vehicle`'s speed limit and decision step.
+    pub fn new(config: &RewardConfig, vehicle: &VehicleConfig) -> Self {
         Reward {
             alpha: config.alpha,
             beta: config.beta,
-            cruise_step: config.cruise_speed * dt,
+            cruise_step: config.cruise_fraction * vehicle.v_max * vehicle.dt,
             penalty: config.formation_penalty,
             credit: config.formation_credit,
         }
@@ -100,7 +100,7 @@ impl Reward {
 
     /// An agent's total in the formation task: its formation term `formation_pay`
     /// ([`TeamFormation::pay`]), its progress r_navi (or its own move along the team's way,
-    /// where `own_move` is given) paid as `reward.cruise_speed` says, and its r_avoid.
+    /// where `own_move` is given) paid as `reward.cruise_fraction` says, and its r_avoid.
     pub fn formation_task_total(
         &self,
         formation_pay: f32,
@@ -174,7 +174,7 @@ pub fn own_move(now: [f32; 2], before: [f32; 2], way: [f32; 2]) -> f32 {
     (now[0] - before[0]) * way[0] + (now[1] - before[1]) * way[1]
 }
 
-/// The progress the navigation term pays for (`reward.cruise_speed`): r_navi up to one step at
+/// The progress the navigation term pays for (`reward.cruise_fraction`): r_navi up to one step at
 /// cruise speed, then as much less as it exceeds it, so the pay peaks at cruise speed.
 fn paid_progress(navi: f32, cruise_step: f32) -> f32 {
     if navi <= cruise_step {
@@ -201,17 +201,23 @@ mod tests {
 
     use super::*;
 
-    /// The paper's weights (α = 5, β = 10), decision steps of 0.5 s, and the given variants.
-    fn sut(cruise_speed: f32, penalty: FormationPenalty, credit: FormationCredit) -> Reward {
+    /// The paper's weights (α = 5, β = 10), v_max = 1 m/s, decision steps of 0.5 s, and the
+    /// given variants.
+    fn sut(cruise_fraction: f32, penalty: FormationPenalty, credit: FormationCredit) -> Reward {
         let config = RewardConfig {
             alpha: 5.0,
             beta: 10.0,
-            cruise_speed,
+            cruise_fraction,
             formation_penalty: penalty,
             formation_credit: credit,
             ..RewardConfig::paper()
         };
-        Reward::new(&config, 0.5)
+        let vehicle = VehicleConfig {
+            v_max: 1.0,
+            dt: 0.5,
+            ..VehicleConfig::default()
+        };
+        Reward::new(&config, &vehicle)
     }
 
     fn paper() -> Reward {
@@ -296,7 +302,7 @@ mod tests {
 
     #[test]
     fn cruise_speed_pays_most_at_one_cruise_step_and_as_much_less_beyond() {
-        // v_c = 0.5 m/s, Δt = 0.5 s: a cruise step is 0.25 m.
+        // v_c = 0.5 · 1 m/s, Δt = 0.5 s: a cruise step is 0.25 m.
         let sut = sut(
             0.5,
             FormationPenalty::NormalizedError,
@@ -309,6 +315,24 @@ mod tests {
         assert_eq!(sut.formation_task_total(0.0, 0.375, None, 0.0), 0.625);
         // Backward progress is paid as it is: 5·(−0.25) = −1.25.
         assert_eq!(sut.formation_task_total(0.0, -0.25, None, 0.0), -1.25);
+    }
+
+    #[test]
+    fn the_cruise_speed_is_the_fraction_of_the_vehicles_speed_limit() {
+        // A car's limits: v_max = 0.25 m/s, Δt = 2 s; f = 0.5 puts v_c at 0.125 m/s, a cruise
+        // step of 0.25 m as above: at it 5·0.25 = 1.25, beyond it (0.375 m) 5·0.125 = 0.625.
+        let config = RewardConfig {
+            cruise_fraction: 0.5,
+            ..RewardConfig::paper()
+        };
+        let car = VehicleConfig {
+            v_max: 0.25,
+            dt: 2.0,
+            ..VehicleConfig::default()
+        };
+        let sut = Reward::new(&config, &car);
+        assert_eq!(sut.formation_task_total(0.0, 0.25, None, 0.0), 1.25);
+        assert_eq!(sut.formation_task_total(0.0, 0.375, None, 0.0), 0.625);
     }
 
     #[test]

@@ -93,7 +93,7 @@ impl WorldParams {
                 config.observation.neighbour_order,
                 lidar.range(),
             ),
-            reward: Reward::new(&config.reward, config.vehicle.dt),
+            reward: Reward::new(&config.reward, &config.vehicle),
             lidar,
             layout,
             ideals,

@@ -367,18 +367,18 @@ fn abreast_after_one_step(config: SimConfig) -> World {
 
 #[test]
 fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
-    let drive_one_step = |cruise_speed: f32| {
+    let drive_one_step = |cruise_fraction: f32| {
         let mut config = paper_config();
-        config.reward.cruise_speed = cruise_speed;
+        config.reward.cruise_fraction = cruise_fraction;
         let world = abreast_after_one_step(config);
         (0..4).map(|i| world.reward(i)).collect::<Vec<_>>()
     };
     let without_cruise = drive_one_step(f32::INFINITY);
     let defaults = paper_config().reward;
     let (alpha, beta) = (defaults.alpha, defaults.beta);
-    // Cruise at 0.4 m/s, 0.04 m a step: the 0.06 m beyond it are taken back, so the step pays
-    // 0.04 − 0.06. Cruise at 5 m/s, beyond v_max: all of the progress is paid.
-    for (cruise, beyond_cruise) in [(0.4, true), (5.0, false)] {
+    // Cruise at 0.4 of v_max, 0.04 m a step: the 0.06 m beyond it are taken back, so the step
+    // pays 0.04 − 0.06. Cruise at v_max itself: all of the progress is paid.
+    for (cruise, beyond_cruise) in [(0.4, true), (1.0, false)] {
         let with_cruise = drive_one_step(cruise);
         for (i, (c, u)) in with_cruise.iter().zip(&without_cruise).enumerate() {
             assert!(u.navi > 0.09, "agent {i} drives: {}", u.navi);
@@ -395,7 +395,7 @@ fn cruise_speed_pays_most_at_cruise_and_reports_the_progress_driven() {
             let expected = u.form + alpha * paid + beta * u.avoid;
             assert!(
                 (c.total - expected).abs() < 1e-6,
-                "agent {i}, cruise {cruise} m/s: total {} vs {expected}",
+                "agent {i}, cruise {cruise} of v_max: total {} vs {expected}",
                 c.total
             );
         }
@@ -1000,28 +1000,29 @@ mod config_errors {
     }
 
     #[test]
-    fn a_cruise_speed_that_is_not_positive_is_named_with_its_value() {
-        let e = error_of("[reward]\ncruise_speed = -0.6\n");
+    fn a_cruise_fraction_outside_zero_to_one_is_named_with_its_value() {
+        for (value, shown) in [("-0.6", "-0.6"), ("nan", "NaN"), ("1.5", "1.5")] {
+            let e = error_of(&format!("[reward]\ncruise_fraction = {value}\n"));
+            assert!(
+                e.contains("reward.cruise_fraction") && e.contains(shown),
+                "{value}: {e}"
+            );
+        }
         assert!(
-            e.contains("reward.cruise_speed") && e.contains("-0.6"),
-            "{e}"
-        );
-        let e = error_of("[reward]\ncruise_speed = nan\n");
-        assert!(
-            e.contains("reward.cruise_speed") && e.contains("NaN"),
-            "{e}"
+            error_of("[reward]\ncruise_fraction = 1.5\n").contains("or inf"),
+            "says how to pay alike at any speed"
         );
     }
 
     #[test]
-    fn a_cruise_speed_in_the_leader_follower_task_is_refused() {
-        let e = error_of(&reward_table("cruise_speed = 0.6\n", FOLLOWER));
+    fn a_cruise_fraction_in_the_leader_follower_task_is_refused() {
+        let e = error_of(&reward_table("cruise_fraction = 0.6\n", FOLLOWER));
         assert!(
-            e.contains("reward.cruise_speed") && e.contains("leader_follower"),
+            e.contains("reward.cruise_fraction") && e.contains("leader_follower"),
             "{e}"
         );
         assert!(
-            e.contains("cruise_speed = inf"),
+            e.contains("cruise_fraction = inf"),
             "says how to pay alike at any speed: {e}"
         );
     }

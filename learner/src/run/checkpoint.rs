@@ -29,11 +29,13 @@ use crate::algo::popart::{NormalizerState, ValueNormalization};
 use crate::run::config::RunConfig;
 use crate::run::transport::ActorCounts;
 
-/// Version of the checkpoint format. Format 2 changed no layout, only what the run
-/// configuration's omitted keys mean: format 1 was written while the reward's defaults were the
-/// paper's and MAPPO's the reference's, and by versions that left out keys added since, so its
-/// configuration is read with those defaults where it is silent ([`read_format_1_config`]).
-pub const FORMAT: u32 = 2;
+/// Version of the checkpoint format. Formats 2 and 3 changed no layout, only the run
+/// configuration: format 1 was written while the reward's defaults were the paper's and MAPPO's
+/// the reference's, and by versions that left out keys added since, so its configuration is
+/// read with those defaults where it is silent ([`read_format_1_config`]); formats 1 and 2 name
+/// the cruise speed in m/s, `reward.cruise_speed`, which format 3 states as a fraction of
+/// `vehicle.v_max`, `reward.cruise_fraction` ([`with_cruise_as_fraction`]).
+pub const FORMAT: u32 = 3;
 /// The checkpoint's file name in a run directory.
 pub const FILE_NAME: &str = "checkpoint.safetensors";
 const METADATA_KEY: &str = "relform";
@@ -194,6 +196,55 @@ fn read_format_1_config(config_toml: &str, origin: &str) -> anyhow::Result<RunCo
     Ok(config)
 }
 
+/// A format-1 or -2 configuration with its cruise speed, `reward.cruise_speed = v_c` in m/s,
+/// rewritten as format 3's `reward.cruise_fraction = v_c / vehicle.v_max`. A line-wise rewrite
+/// of the one line that names it, because a `toml::Table` could not hold every configuration
+/// (see [`Named`]); the trainer wrote these files with `toml`, one key a line.
+fn with_cruise_as_fraction(config_toml: &str) -> anyhow::Result<String> {
+    #[derive(Deserialize, Default)]
+    #[serde(default)]
+    struct Document {
+        sim: Sim,
+    }
+    #[derive(Deserialize, Default)]
+    #[serde(default)]
+    struct Sim {
+        vehicle: Vehicle,
+        reward: Reward,
+    }
+    #[derive(Deserialize, Default)]
+    #[serde(default)]
+    struct Vehicle {
+        v_max: Option<f32>,
+    }
+    #[derive(Deserialize, Default)]
+    #[serde(default)]
+    struct Reward {
+        cruise_speed: Option<f32>,
+    }
+    let document: Document = toml::from_str(config_toml)?;
+    let Some(cruise_speed) = document.sim.reward.cruise_speed else {
+        return Ok(config_toml.to_string());
+    };
+    let v_max = document
+        .sim
+        .vehicle
+        .v_max
+        .unwrap_or(sim::config::VehicleConfig::default().v_max);
+    let fraction = cruise_speed / v_max;
+    Ok(config_toml
+        .lines()
+        .map(
+            |line| match line.trim_start().strip_prefix("cruise_speed") {
+                Some(rest) if rest.trim_start().starts_with('=') => {
+                    format!("cruise_fraction = {fraction}\n")
+                }
+                _ => format!("{line}\n"),
+            },
+        )
+        .collect())
+}
+
 /// The keys a TOML document names, nested. Values other than tables are skipped unread: a
 /// `toml::Table` could not hold the u64 step counts beyond i64::MAX a configuration may carry.
 #[derive(Deserialize)]
@@ -283,7 +334,8 @@ impl Checkpoint {
         let state: TrainerState = serde_json::from_str(json).with_context(what)?;
         let origin = format!("{} (its configuration)", what());
         let config = match state.format {
-            1 => read_format_1_config(&state.config_toml, &origin)?,
+            1 => read_format_1_config(&with_cruise_as_fraction(&state.config_toml)?, &origin)?,
+            2 => RunConfig::from_toml(&with_cruise_as_fraction(&state.config_toml)?, &origin)?,
             FORMAT => RunConfig::from_toml(&state.config_toml, &origin)?,
             other => bail!(
                 "{}: format {other}, this relform reads formats 1 to {FORMAT}",
@@ -778,17 +830,52 @@ mod tests {
         std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
 
         // Format 2 means today's defaults where it is silent; other formats are refused.
-        let path = saved_as(&saved, FORMAT, sparse.clone(), "format2");
+        let path = saved_as(&saved, 2, sparse.clone(), "format2");
         let loaded = Checkpoint::load(&path).unwrap().config;
         assert_eq!(
-            loaded.sim.reward.cruise_speed,
-            sim::config::RewardConfig::default().cruise_speed
+            loaded.sim.reward.cruise_fraction,
+            sim::config::RewardConfig::default().cruise_fraction
         );
         std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
         let path = saved_as(&saved, FORMAT + 1, sparse, "format3");
         let err = format!("{:#}", Checkpoint::load(&path).err().unwrap());
         assert!(err.contains(&format!("format {}", FORMAT + 1)), "{err}");
         std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+    }
+
+    #[test]
+    fn a_cruise_speed_in_m_per_s_of_formats_1_and_2_reads_as_a_fraction_of_v_max() {
+        // A 0.2 m/s cruise under v_max = 0.4 m/s is half of it; the paper's inf stays inf.
+        let saved = mappo(&sim::SimConfig::default(), 1);
+        for (format, cruise_speed, fraction) in
+            [(1, "0.2", 0.5), (2, "0.2", 0.5), (2, "inf", f32::INFINITY)]
+        {
+            let mut config: toml::Table =
+                toml::from_str(&run_config(sim::SimConfig::default()).to_toml().unwrap()).unwrap();
+            let sim = config["sim"].as_table_mut().unwrap();
+            sim["vehicle"]
+                .as_table_mut()
+                .unwrap()
+                .insert("v_max".into(), 0.4.into());
+            let reward = sim["reward"].as_table_mut().unwrap();
+            reward.remove("cruise_fraction");
+            let written = toml::to_string(&config).unwrap().replace(
+                "[sim.reward]\n",
+                &format!("[sim.reward]\ncruise_speed = {cruise_speed}\n"),
+            );
+            let path = saved_as(
+                &saved,
+                format,
+                written,
+                &format!("cruise{format}{cruise_speed}"),
+            );
+            let loaded = Checkpoint::load(&path).unwrap().config;
+            assert_eq!(
+                loaded.sim.reward.cruise_fraction, fraction,
+                "format {format}, {cruise_speed} m/s"
+            );
+            std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+        }
     }
 
     #[test]
