@@ -10,7 +10,9 @@
 //! scenario, or that was trained for the other task, is refused before any episode runs.
 //!
 //! Per controller the report has E/G (over each whole episode, over its second half, after its
-//! last step), the formation convergence step (the first step after which E/G stays under
+//! last step, and on the approach: over the steps whose team centroid is within one formation
+//! span, √G, of the destination — a team that loosens as it arrives shows it there), the
+//! formation convergence step (the first step after which E/G stays under
 //! [`CONVERGED`] to the episode's end; episodes that end above it have none), the
 //! collision-free and arrival rates, the arrival time and the navigation reward (mean progress
 //! toward the destination, m/s). `--plot` draws the mean E/G and navigation reward against the
@@ -273,6 +275,11 @@ struct EpisodeRecord {
     pub present: Vec<usize>,
     /// Collisions counted over the active agents.
     pub collisions: Vec<u32>,
+    /// The distance of the active agents' centroid from the destination, m.
+    pub centroid_distance: Vec<f64>,
+    /// √G of the team's ideal formation as the episode starts, m: its largest distance between
+    /// two vertices, the radius of "the approach".
+    pub approach_radius: f64,
 }
 
 impl EpisodeRecord {
@@ -284,6 +291,19 @@ impl EpisodeRecord {
             Some(t) if t + 1 < self.formation_error.len() => Some(t + 1),
             Some(_) => None,
         }
+    }
+
+    /// E/G averaged over the approach: the steps whose centroid is within
+    /// [`Self::approach_radius`] of the destination; `None` if the team never came so near.
+    pub fn approach_error(&self) -> Option<f64> {
+        let near: Vec<f64> = self
+            .formation_error
+            .iter()
+            .zip(&self.centroid_distance)
+            .filter(|&(_, &d)| d <= self.approach_radius)
+            .map(|(&e, _)| e)
+            .collect();
+        (!near.is_empty()).then(|| near.iter().sum::<f64>() / near.len() as f64)
     }
 
     /// The indices at which the team is smaller than at the one before: its disconnections.
@@ -351,8 +371,10 @@ fn record_episode(
         t.episode(world)?;
     }
     let dt = world.params().kinematics.dt as f64;
-    let (mut formation_error, mut progress, mut present, mut collisions) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let approach_radius = world.ideal().map_or(0.0, |q| q.scale().sqrt());
+    let destination = world.destination().map(f64::from);
+    let (mut formation_error, mut progress, mut present, mut collisions, mut centroid_distance) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let stats = run_episode(world, prepared.controller.as_mut(), |w| {
         if let Some(t) = trace.as_deref_mut() {
             t.step(w)?;
@@ -363,6 +385,12 @@ fn record_episode(
         progress.push(navi / active.len().max(1) as f64 / dt);
         present.push(active.len());
         collisions.push(active.iter().map(|&i| w.collisions(i)).sum());
+        let positions = w.active_positions();
+        let n = positions.len().max(1) as f64;
+        let centroid = positions
+            .iter()
+            .fold([0.0, 0.0], |c, p| [c[0] + p[0] / n, c[1] + p[1] / n]);
+        centroid_distance.push((centroid[0] - destination[0]).hypot(centroid[1] - destination[1]));
         Ok(())
     })?;
     Ok(EpisodeRecord {
@@ -371,6 +399,8 @@ fn record_episode(
         progress,
         present,
         collisions,
+        centroid_distance,
+        approach_radius,
     })
 }
 
@@ -391,6 +421,12 @@ pub struct EvalSummary {
     pub episode_formation_error_normalized: f64,
     /// E/G after each episode's last step, averaged.
     pub final_formation_error_normalized: f64,
+    /// E/G on the approach (the steps whose centroid is within √G of the destination),
+    /// averaged over each episode's approach, then over the episodes that had one; `null` if
+    /// none did.
+    pub approach_formation_error_normalized: Option<f64>,
+    /// The fraction of episodes whose centroid came within √G of the destination.
+    pub approach_rate: f64,
     /// The mean convergence step of the episodes that converged (module docs); `null` if none.
     pub convergence_step_mean: Option<f64>,
     /// The fraction of episodes that converged.
@@ -417,6 +453,10 @@ impl EvalSummary {
             .iter()
             .filter_map(|r| r.convergence_step().map(|t| t as f64))
             .collect();
+        let approaches: Vec<f64> = all
+            .iter()
+            .filter_map(EpisodeRecord::approach_error)
+            .collect();
         let dt = world.params().kinematics.dt as f64;
         let arrivals: Vec<f64> = all
             .iter()
@@ -433,6 +473,8 @@ impl EvalSummary {
             mean_formation_error_normalized: mean(&|s| s.second_half_formation_error_normalized),
             episode_formation_error_normalized: mean(&|s| s.mean_formation_error_normalized),
             final_formation_error_normalized: mean(&|s| s.final_formation_error_normalized),
+            approach_rate: approaches.len() as f64 / n,
+            approach_formation_error_normalized: mean_of_some(approaches),
             converged_rate: converged.len() as f64 / n,
             convergence_step_mean: mean_of_some(converged),
             collision_free_rate: mean(&|s| (s.collisions == 0) as u8 as f64),
@@ -760,7 +802,7 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
         fn(f64) -> String,
     );
     let percent = |v: f64| format!("{:.0} %", 100.0 * v);
-    let columns: [Column; 9] = [
+    let columns: [Column; 10] = [
         (
             "E/G, episode",
             Best::Lowest,
@@ -777,6 +819,12 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
             "E/G, final",
             Best::Lowest,
             |s| Some(s.final_formation_error_normalized),
+            |v| format!("{v:.4}"),
+        ),
+        (
+            "E/G, approach",
+            Best::Lowest,
+            |s| s.approach_formation_error_normalized,
             |v| format!("{v:.4}"),
         ),
         (
@@ -945,7 +993,20 @@ mod tests {
             progress: Vec::new(),
             present: present.to_vec(),
             collisions: vec![0; present.len()],
+            centroid_distance: vec![f64::INFINITY; errors.len()],
+            approach_radius: 0.0,
         }
+    }
+
+    #[test]
+    fn the_approach_is_the_steps_within_one_formation_span_of_the_destination() {
+        // √G = 2 m: the steps at 2 m and 1 m count, the ones at 5 m and 3 m do not.
+        let mut r = record(&[0.01, 0.02, 0.04, 0.08], &[4; 4]);
+        r.approach_radius = 2.0;
+        r.centroid_distance = vec![5.0, 3.0, 2.0, 1.0];
+        assert_eq!(r.approach_error(), Some((0.04 + 0.08) / 2.0));
+        r.centroid_distance = vec![5.0, 4.0, 3.0, 2.5];
+        assert_eq!(r.approach_error(), None, "never within 2 m");
     }
 
     #[test]
@@ -1070,12 +1131,13 @@ mod tests {
         let cells =
             |row: &str| -> Vec<String> { row.split('|').map(|c| c.trim().to_string()).collect() };
         let (ra, rb) = (cells(rows[2]), cells(rows[3]));
-        // Columns: controller, E/G episode, second half, final, convergence, …
+        // Columns: controller, E/G episode, second half, final, approach, convergence, …
         assert_eq!(ra[3], "**0.0100**");
         assert_eq!(rb[3], "0.0200");
-        assert_eq!((ra[5].as_str(), rb[5].as_str()), ("—", "**12.0**"));
-        assert_eq!((ra[7].as_str(), rb[7].as_str()), ("90 %", "**100 %**"));
-        assert_eq!((ra[10].as_str(), rb[10].as_str()), ("0.500", "**0.800**"));
+        assert_eq!((ra[5].as_str(), rb[5].as_str()), ("—", "—"), "no approach");
+        assert_eq!((ra[6].as_str(), rb[6].as_str()), ("—", "**12.0**"));
+        assert_eq!((ra[8].as_str(), rb[8].as_str()), ("90 %", "**100 %**"));
+        assert_eq!((ra[11].as_str(), rb[11].as_str()), ("0.500", "**0.800**"));
         // A tie is bold on both rows.
         assert_eq!(
             (ra[2].as_str(), rb[2].as_str()),
