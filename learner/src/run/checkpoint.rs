@@ -197,7 +197,8 @@ fn read_format_1_config(config_toml: &str, origin: &str) -> anyhow::Result<RunCo
 }
 
 /// A format-1 or -2 configuration with its cruise speed, `reward.cruise_speed = v_c` in m/s,
-/// rewritten as format 3's `reward.cruise_fraction = v_c / vehicle.v_max`. A line-wise rewrite
+/// rewritten as format 3's `reward.cruise_fraction = v_c / vehicle.v_max` — or `inf` where v_c
+/// was beyond v_max, which paid progress alike at every reachable speed. A line-wise rewrite
 /// of the one line that names it, because a `toml::Table` could not hold every configuration
 /// (see [`Named`]); the trainer wrote these files with `toml`, one key a line.
 fn with_cruise_as_fraction(config_toml: &str) -> anyhow::Result<String> {
@@ -231,7 +232,10 @@ fn with_cruise_as_fraction(config_toml: &str) -> anyhow::Result<String> {
         .vehicle
         .v_max
         .unwrap_or(sim::config::VehicleConfig::default().v_max);
-    let fraction = cruise_speed / v_max;
+    let fraction = match cruise_speed / v_max {
+        beyond_reach if beyond_reach > 1.0 => f32::INFINITY,
+        fraction => fraction,
+    };
     Ok(config_toml
         .lines()
         .map(
@@ -845,11 +849,16 @@ mod tests {
 
     #[test]
     fn a_cruise_speed_in_m_per_s_of_formats_1_and_2_reads_as_a_fraction_of_v_max() {
-        // A 0.2 m/s cruise under v_max = 0.4 m/s is half of it; the paper's inf stays inf.
+        // A 0.2 m/s cruise under v_max = 0.4 m/s is half of it; the paper's inf stays inf, and
+        // so does a cruise beyond v_max (the old default's 0.9 m/s for a car), which paid alike
+        // at every reachable speed.
         let saved = mappo(&sim::SimConfig::default(), 1);
-        for (format, cruise_speed, fraction) in
-            [(1, "0.2", 0.5), (2, "0.2", 0.5), (2, "inf", f32::INFINITY)]
-        {
+        for (format, cruise_speed, fraction) in [
+            (1, "0.2", 0.5),
+            (2, "0.2", 0.5),
+            (2, "inf", f32::INFINITY),
+            (2, "0.9", f32::INFINITY),
+        ] {
             let mut config: toml::Table =
                 toml::from_str(&run_config(sim::SimConfig::default()).to_toml().unwrap()).unwrap();
             let sim = config["sim"].as_table_mut().unwrap();
