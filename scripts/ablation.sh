@@ -39,6 +39,10 @@ change() {
 }
 
 for variant in $variants; do
+  change "$variant" > /dev/null # an unknown name stops the sweep here, not in a subshell
+done
+
+for variant in $variants; do
   read -r file table line <<<"$(change "$variant")" || true
   : > "$out/$variant.sim.toml"
   : > "$out/$variant.train.toml"
