@@ -2,12 +2,12 @@
 # Teachers of the adaptation student (paper §III-B): one MAPPO run per team size n = 3,
 # 4, 5 (triangle, square, pentagon of side 4 m, level 0), each in the 5-slot observation layout
 # of configs/teacher-*.toml, so every teacher and the student share one input layout, trained
-# with four minibatches per PPO epoch (configs/train/4-minibatches.toml; the teachers' results:
-# docs/experiments/adaptation.md). A run that already has a checkpoint is resumed up to its budget
-# instead of started again.
+# with relform's default recipe for 1 M env steps each (~7-10 min each on the 2-core machine;
+# the teachers' results: docs/RESULTS.md, formation adaptation). A run that already has a
+# checkpoint is resumed up to its budget instead of started again.
 #
 #   scripts/train-teachers.sh                      # runs/teachers/{3,4,5}
-#   STEPS_5=8M OUT=runs/teachers scripts/train-teachers.sh
+#   STEPS_5=2M OUT=runs/teachers scripts/train-teachers.sh
 #
 # Then: relform distill --teacher runs/teachers/3 --teacher runs/teachers/4 --teacher runs/teachers/5
 set -euo pipefail
@@ -15,7 +15,7 @@ cd "$(dirname "$0")/.."
 
 out="${OUT:-runs/teachers}"
 seed="${SEED:-0}"
-declare -A budget=([3]="${STEPS_3:-2M}" [4]="${STEPS_4:-2M}" [5]="${STEPS_5:-2M}")
+declare -A budget=([3]="${STEPS_3:-1M}" [4]="${STEPS_4:-1M}" [5]="${STEPS_5:-1M}")
 declare -A shape=([3]=triangle [4]=square [5]=pentagon)
 
 cargo build --release --quiet -p learner
@@ -26,8 +26,7 @@ for n in 3 4 5; do
   if [[ -f "$run/checkpoint.safetensors" ]]; then
     "$relform" train --resume "$run" --total-env-steps "${budget[$n]}" --no-progress
   else
-    "$relform" train --config "configs/teacher-$n-${shape[$n]}.toml" \
-      --train-config configs/train/4-minibatches.toml --curriculum 0:100M \
+    "$relform" train --config "configs/teacher-$n-${shape[$n]}.toml" --curriculum 0:100M \
       --total-env-steps "${budget[$n]}" --seed "$seed" --run-dir "$run" --no-progress
   fi
   "$relform" eval --checkpoint "$run" --episodes 40 --seed 1000 --json > "$run/eval.json"
