@@ -714,7 +714,9 @@ impl World {
         [dx / d, dy / d]
     }
 
-    fn centroid_distance_to_destination(&self) -> f32 {
+    /// The distance of the active agents' centroid from the destination, m (what arrival is
+    /// judged by); ∞ when no agent is active.
+    pub fn centroid_distance_to_destination(&self) -> f32 {
         self.active_centroid().map_or(f32::INFINITY, |c| {
             length(self.destination[0] - c[0], self.destination[1] - c[1])
         })

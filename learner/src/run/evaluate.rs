@@ -372,7 +372,6 @@ fn record_episode(
     }
     let dt = world.params().kinematics.dt as f64;
     let approach_radius = world.ideal().map_or(0.0, |q| q.scale().sqrt());
-    let destination = world.destination().map(f64::from);
     let (mut formation_error, mut progress, mut present, mut collisions, mut centroid_distance) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let stats = run_episode(world, prepared.controller.as_mut(), |w| {
@@ -385,12 +384,7 @@ fn record_episode(
         progress.push(navi / active.len().max(1) as f64 / dt);
         present.push(active.len());
         collisions.push(active.iter().map(|&i| w.collisions(i)).sum());
-        let positions = w.active_positions();
-        let n = positions.len().max(1) as f64;
-        let centroid = positions
-            .iter()
-            .fold([0.0, 0.0], |c, p| [c[0] + p[0] / n, c[1] + p[1] / n]);
-        centroid_distance.push((centroid[0] - destination[0]).hypot(centroid[1] - destination[1]));
+        centroid_distance.push(w.centroid_distance_to_destination() as f64);
         Ok(())
     })?;
     Ok(EpisodeRecord {
