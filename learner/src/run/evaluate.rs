@@ -296,14 +296,13 @@ impl EpisodeRecord {
     /// E/G averaged over the approach: the steps whose centroid is within
     /// [`Self::approach_radius`] of the destination; `None` if the team never came so near.
     pub fn approach_error(&self) -> Option<f64> {
-        let near: Vec<f64> = self
+        let (sum, steps) = self
             .formation_error
             .iter()
             .zip(&self.centroid_distance)
             .filter(|&(_, &d)| d <= self.approach_radius)
-            .map(|(&e, _)| e)
-            .collect();
-        (!near.is_empty()).then(|| near.iter().sum::<f64>() / near.len() as f64)
+            .fold((0.0, 0usize), |(sum, steps), (&e, _)| (sum + e, steps + 1));
+        (steps > 0).then(|| sum / steps as f64)
     }
 
     /// The indices at which the team is smaller than at the one before: its disconnections.
