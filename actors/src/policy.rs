@@ -12,15 +12,16 @@
 //! Parameters live in one ordered [`ParamSet`]: the flat f32 blob of a weights message is the
 //! concatenation of every parameter, row-major, in the order they are listed by
 //! [`ParamSet::names`] (actor first, then critic; within a network the layers in forward order,
-//! weight before bias). LayerNorm is relform's fused op with a backward (`layer_norm`; candle-nn's
-//! fused one has none, its composed one is slow), and so are each hidden layer's Linear → ReLU →
-//! LayerNorm (`dense`) and the GRU over a whole sequence (`gru`: the recurrence and its
-//! backpropagation through time, each one op).
+//! weight before bias). The whole network, forward and backward — the recurrence and its
+//! backpropagation through time included — is one fused op (`ops::Network`), which takes a
+//! network's parameters as one flat tensor in that order.
 
 use candle_core::{D, DType, Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use sim::WorldParams;
+
+use crate::ops::{HIDDEN_LAYERS, Network, NetworkShape};
 
 /// Width of every hidden layer and of the GRU (paper §IV-A).
 pub const HIDDEN: usize = 64;
@@ -192,111 +193,48 @@ impl Init {
     }
 }
 
-struct Linear {
-    weight: Tensor,
-    bias: Tensor,
+/// One recurrent network: its parameters and the op that runs it.
+struct RecurrentNet {
+    /// In blob order, which is the op's (`NetworkShape::parameter_sizes`).
+    parameters: Vec<Tensor>,
+    network: Network,
 }
 
-impl Linear {
-    /// Orthogonal weight of the given gain, zero bias.
-    fn new(
-        params: &mut ParamSet,
-        init: &mut Init,
-        name: &str,
+/// Adds a network's parameters to the [`ParamSet`] in blob order, each named after its layer.
+struct Builder<'a> {
+    params: &'a mut ParamSet,
+    init: &'a mut Init,
+    name: &'a str,
+    parameters: Vec<Tensor>,
+}
+
+impl Builder<'_> {
+    fn add(&mut self, suffix: String, init: Tensor) -> candle_core::Result<()> {
+        let name = format!("{}.{suffix}", self.name);
+        self.parameters.push(self.params.add(name, init)?);
+        Ok(())
+    }
+
+    /// A Linear layer (inp → out): orthogonal weight of the given gain, zero bias.
+    fn linear(
+        &mut self,
+        layer: &str,
         (inp, out): (usize, usize),
         gain: f64,
-    ) -> candle_core::Result<Self> {
-        Ok(Linear {
-            weight: params.add(format!("{name}.weight"), init.orthogonal(out, inp, gain)?)?,
-            bias: params.add(format!("{name}.bias"), init.constant(&[out], 0.0)?)?,
-        })
+    ) -> candle_core::Result<()> {
+        let weight = self.init.orthogonal(out, inp, gain)?;
+        self.add(format!("{layer}.weight"), weight)?;
+        let bias = self.init.constant(&[out], 0.0)?;
+        self.add(format!("{layer}.bias"), bias)
     }
 
-    /// x Wᵀ + 1 bᵀ. The bias enters through a rank-1 product rather than a broadcast add: its
-    /// gradient is then 1ᵀ·∂L/∂y, a matrix product, where candle would sum the broadcast over
-    /// the batch on a strided scalar path (a tenth of an update's time, measured with perf).
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let rows = x.dim(0)?;
-        let ones = Tensor::ones((rows, 1), x.dtype(), x.device())?;
-        x.matmul(&self.weight.t()?)? + ones.matmul(&self.bias.unsqueeze(0)?)?
+    /// A LayerNorm of `width`: gain 1, bias 0.
+    fn layer_norm(&mut self, layer: &str, width: usize) -> candle_core::Result<()> {
+        let gain = self.init.constant(&[width], 1.0)?;
+        self.add(format!("{layer}.weight"), gain)?;
+        let bias = self.init.constant(&[width], 0.0)?;
+        self.add(format!("{layer}.bias"), bias)
     }
-}
-
-struct LayerNorm {
-    gain: Tensor,
-    bias: Tensor,
-}
-
-impl LayerNorm {
-    fn new(
-        params: &mut ParamSet,
-        init: &Init,
-        name: &str,
-        width: usize,
-    ) -> candle_core::Result<Self> {
-        Ok(LayerNorm {
-            gain: params.add(format!("{name}.weight"), init.constant(&[width], 1.0)?)?,
-            bias: params.add(format!("{name}.bias"), init.constant(&[width], 0.0)?)?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        crate::ops::layer_norm(x, &self.gain, &self.bias, LAYER_NORM_EPS)
-    }
-}
-
-struct Gru {
-    input: Linear,
-    recurrent: Linear,
-}
-
-impl Gru {
-    fn new(
-        params: &mut ParamSet,
-        init: &mut Init,
-        name: &str,
-        width: usize,
-    ) -> candle_core::Result<Self> {
-        Ok(Gru {
-            input: Linear::new(
-                params,
-                init,
-                &format!("{name}.input"),
-                (width, 3 * width),
-                UNIT_GAIN,
-            )?,
-            recurrent: Linear::new(
-                params,
-                init,
-                &format!("{name}.recurrent"),
-                (width, 3 * width),
-                UNIT_GAIN,
-            )?,
-        })
-    }
-
-    /// All states over a time-major sequence (`RecurrentNet::sequence`), as one fused op
-    /// (`crate::ops::gru_sequence`).
-    fn sequence(&self, x: &Tensor, h0: &Tensor, masks: &Tensor) -> candle_core::Result<Tensor> {
-        crate::ops::gru_sequence(
-            x,
-            h0,
-            (&self.input.weight, &self.input.bias),
-            (&self.recurrent.weight, &self.recurrent.bias),
-            masks,
-        )
-    }
-}
-
-/// One recurrent network: feature layers, GRU, head.
-struct RecurrentNet {
-    /// (1, in), constant.
-    input_scale: Tensor,
-    input_norm: LayerNorm,
-    layers: Vec<(Linear, LayerNorm)>,
-    gru: Gru,
-    gru_norm: LayerNorm,
-    head: Linear,
 }
 
 impl RecurrentNet {
@@ -309,35 +247,38 @@ impl RecurrentNet {
         head_gain: f64,
     ) -> candle_core::Result<Self> {
         let inp = input_scale.len();
-        let input_scale = Tensor::from_slice(input_scale, (1, inp), &init.device)?;
-        let input_norm = LayerNorm::new(params, init, &format!("{name}.input_norm"), inp)?;
-        let mut layers = Vec::new();
+        let mut b = Builder {
+            params,
+            init,
+            name,
+            parameters: Vec::new(),
+        };
+        b.layer_norm("input_norm", inp)?;
         let mut width = inp;
-        for k in 0..3 {
-            let linear = Linear::new(
-                params,
-                init,
-                &format!("{name}.layers.{k}.linear"),
-                (width, HIDDEN),
-                HIDDEN_GAIN,
-            )?;
-            let norm = LayerNorm::new(params, init, &format!("{name}.layers.{k}.norm"), HIDDEN)?;
-            layers.push((linear, norm));
+        for k in 0..HIDDEN_LAYERS {
+            b.linear(&format!("layers.{k}.linear"), (width, HIDDEN), HIDDEN_GAIN)?;
+            b.layer_norm(&format!("layers.{k}.norm"), HIDDEN)?;
             width = HIDDEN;
         }
+        b.linear("gru.input", (HIDDEN, 3 * HIDDEN), UNIT_GAIN)?;
+        b.linear("gru.recurrent", (HIDDEN, 3 * HIDDEN), UNIT_GAIN)?;
+        b.layer_norm("gru_norm", HIDDEN)?;
+        b.linear("head", (HIDDEN, out), head_gain)?;
+        let shape = NetworkShape {
+            inputs: inp,
+            hidden: HIDDEN,
+            outputs: out,
+        };
+        let sizes: Vec<usize> = b.parameters.iter().map(Tensor::elem_count).collect();
+        if sizes != shape.parameter_sizes() {
+            candle_core::bail!(
+                "{name}: parameters of sizes {sizes:?}, the network op reads {:?}",
+                shape.parameter_sizes()
+            );
+        }
         Ok(RecurrentNet {
-            input_scale,
-            input_norm,
-            layers,
-            gru: Gru::new(params, init, &format!("{name}.gru"), HIDDEN)?,
-            gru_norm: LayerNorm::new(params, init, &format!("{name}.gru_norm"), HIDDEN)?,
-            head: Linear::new(
-                params,
-                init,
-                &format!("{name}.head"),
-                (HIDDEN, out),
-                head_gain,
-            )?,
+            parameters: b.parameters,
+            network: Network::new(shape, input_scale, LAYER_NORM_EPS)?,
         })
     }
 
@@ -345,9 +286,7 @@ impl RecurrentNet {
     /// t·batch + b for step t of sequence b, `h0` (batch, 64) the states before step 0, `masks`
     /// (steps·batch, 1), 0 where an episode starts (the state is reset before that step).
     /// Returns the outputs (steps·batch, out) and the GRU state after every step
-    /// (steps·batch, 64), in the same row order.
-    ///
-    /// Only the GRU runs step by step; the feature layers and the head see all steps at once.
+    /// (steps·batch, 64), in the same row order; the gradient flows through the outputs only.
     fn sequence(
         &self,
         x: &Tensor,
@@ -363,22 +302,12 @@ impl RecurrentNet {
                 x.dim(0)?
             );
         }
-        let mut y = self
-            .input_norm
-            .forward(&x.broadcast_mul(&self.input_scale)?)?;
-        for (linear, norm) in &self.layers {
-            y = crate::ops::dense_relu_norm(
-                &y,
-                &linear.weight,
-                &linear.bias,
-                &norm.gain,
-                &norm.bias,
-                LAYER_NORM_EPS,
-            )?;
-        }
-        let states = self.gru.sequence(&y, h0, masks)?;
-        let out = self.head.forward(&self.gru_norm.forward(&states)?)?;
-        Ok((out, states))
+        let flat = self
+            .parameters
+            .iter()
+            .map(Tensor::flatten_all)
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        self.network.sequence(x, h0, &Tensor::cat(&flat, 0)?, masks)
     }
 }
 

@@ -1,4 +1,4 @@
-//! What the fused ops (`gru`, `layer_norm`, `dense`) read from candle's CPU storage.
+//! What the network op reads from candle's CPU storage.
 
 use candle_core::{CpuStorage, Layout};
 

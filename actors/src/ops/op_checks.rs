@@ -1,6 +1,5 @@
-//! The checks every fused op's tests make (`gru`, `dense`, `layer_norm`): outputs and every
-//! gradient against the same computation composed of candle's ops, and gradients against
-//! central finite differences.
+//! The checks the network op's tests make: outputs and every gradient against the same
+//! computation composed of candle's ops, and gradients against central finite differences.
 
 use candle_core::{Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};

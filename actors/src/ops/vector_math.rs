@@ -1,6 +1,6 @@
-//! Element-wise kernels of the fused ops (`gru`, `layer_norm`), written so the compiler can
-//! vectorize them, and [`vectorized`], which runs a kernel compiled for the CPU's vector
-//! extensions.
+//! Element-wise kernels of the network op's layers (`gru`, `layer_norm`, `dense`), written so
+//! the compiler can vectorize them, and [`vectorized`], which runs a kernel compiled for the
+//! CPU's vector extensions.
 //!
 //! relform is built for the x86-64 baseline (SSE2), where a loop over f32 gets 4 lanes at best,
 //! `f32::exp` is a scalar library call and a running sum is a serial chain. So: the kernels are
