@@ -286,29 +286,58 @@ impl RecurrentNet {
     /// t·batch + b for step t of sequence b, `h0` (batch, 64) the states before step 0, `masks`
     /// (steps·batch, 1), 0 where an episode starts (the state is reset before that step).
     /// Returns the outputs (steps·batch, out) and the GRU state after every step
-    /// (steps·batch, 64), in the same row order; the gradient flows through the outputs only.
+    /// (steps·batch, 64), in the same row order. Inference: the parameters enter detached, so
+    /// candle records no graph and the op keeps none of its buffers.
     fn sequence(
         &self,
         x: &Tensor,
         h0: &Tensor,
         masks: &Tensor,
         steps: usize,
-    ) -> candle_core::Result<(Tensor, Tensor)> {
-        let batch = h0.dim(0)?;
-        if x.dim(0)? != steps * batch {
-            candle_core::bail!(
-                "a sequence of {steps} steps of {batch} sequences needs {} rows, got {}",
-                steps * batch,
-                x.dim(0)?
-            );
-        }
+    ) -> candle_core::Result<[Tensor; 2]> {
+        check_rows(x, h0, steps)?;
+        let parameters = self.flat_parameters()?.detach();
+        let (outputs, states) = self.network.sequence(x, h0, &parameters, masks)?;
+        Ok([outputs, states])
+    }
+
+    /// The outputs of the same pass, carrying the gradient of every parameter: a training
+    /// pass, which needs no states.
+    fn training_outputs(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        masks: &Tensor,
+        steps: usize,
+    ) -> candle_core::Result<[Tensor; 1]> {
+        check_rows(x, h0, steps)?;
+        Ok([self
+            .network
+            .outputs(x, h0, &self.flat_parameters()?, masks)?])
+    }
+
+    /// The parameters as the op's one flat tensor, in blob order.
+    fn flat_parameters(&self) -> candle_core::Result<Tensor> {
         let flat = self
             .parameters
             .iter()
             .map(Tensor::flatten_all)
             .collect::<candle_core::Result<Vec<_>>>()?;
-        self.network.sequence(x, h0, &Tensor::cat(&flat, 0)?, masks)
+        Tensor::cat(&flat, 0)
     }
+}
+
+/// `x` holds `steps` steps of the `h0.dim(0)` sequences.
+fn check_rows(x: &Tensor, h0: &Tensor, steps: usize) -> candle_core::Result<()> {
+    let batch = h0.dim(0)?;
+    if x.dim(0)? != steps * batch {
+        candle_core::bail!(
+            "a sequence of {steps} steps of {batch} sequences needs {} rows, got {}",
+            steps * batch,
+            x.dim(0)?
+        );
+    }
+    Ok(())
 }
 
 /// Whether all agents share one actor and one critic (parameter sharing, the MAPPO default) or
@@ -412,7 +441,8 @@ impl ActorCritic {
         self.critics.len()
     }
 
-    /// The actor over `steps` steps of a batch ([`RecurrentNet::sequence`]): logits and states.
+    /// The actor over `steps` steps of a batch ([`RecurrentNet::sequence`]): logits and states,
+    /// for inference (no gradient).
     pub fn actor_sequence(
         &self,
         x: &Tensor,
@@ -420,7 +450,10 @@ impl ActorCritic {
         masks: &Tensor,
         steps: usize,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        per_slot(&self.actors, x, h0, masks, steps)
+        let [logits, states] = per_slot(&self.actors, x, h0, masks, |net, x, h0, m| {
+            net.sequence(x, h0, m, steps)
+        })?;
+        Ok((logits, states))
     }
 
     /// The critic likewise: values (normalized, see [`ValueScale`]) and states.
@@ -431,7 +464,39 @@ impl ActorCritic {
         masks: &Tensor,
         steps: usize,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        per_slot(&self.critics, x, h0, masks, steps)
+        let [values, states] = per_slot(&self.critics, x, h0, masks, |net, x, h0, m| {
+            net.sequence(x, h0, m, steps)
+        })?;
+        Ok((values, states))
+    }
+
+    /// The actor's logits over the same inputs, carrying the gradient of its parameters: for
+    /// training.
+    pub fn actor_training(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        masks: &Tensor,
+        steps: usize,
+    ) -> candle_core::Result<Tensor> {
+        let [logits] = per_slot(&self.actors, x, h0, masks, |net, x, h0, m| {
+            net.training_outputs(x, h0, m, steps)
+        })?;
+        Ok(logits)
+    }
+
+    /// The critic's values likewise.
+    pub fn critic_training(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        masks: &Tensor,
+        steps: usize,
+    ) -> candle_core::Result<Tensor> {
+        let [values] = per_slot(&self.critics, x, h0, masks, |net, x, h0, m| {
+            net.training_outputs(x, h0, m, steps)
+        })?;
+        Ok(values)
     }
 
     /// A (rows, width) tensor from a row-major slice.
@@ -446,17 +511,18 @@ impl ActorCritic {
     }
 }
 
-/// Runs `nets` over a batch: the one shared net over all rows, or net i over slot i's rows
-/// (every `nets.len()`-th), reassembled in the batch's row order.
-fn per_slot(
+/// Runs `nets` over a batch with `run` (a pass giving `N` tensors of one row per batch row):
+/// the one shared net over all rows, or net i over slot i's rows (every `nets.len()`-th),
+/// reassembled in the batch's row order.
+fn per_slot<const N: usize>(
     nets: &[RecurrentNet],
     x: &Tensor,
     h0: &Tensor,
     masks: &Tensor,
-    steps: usize,
-) -> candle_core::Result<(Tensor, Tensor)> {
+    run: impl Fn(&RecurrentNet, &Tensor, &Tensor, &Tensor) -> candle_core::Result<[Tensor; N]>,
+) -> candle_core::Result<[Tensor; N]> {
     if let [net] = nets {
-        return net.sequence(x, h0, masks, steps);
+        return run(net, x, h0, masks);
     }
     let n = nets.len();
     let slot = |t: &Tensor, i: usize| -> candle_core::Result<Tensor> {
@@ -466,17 +532,21 @@ fn per_slot(
             .squeeze(1)?
             .contiguous()
     };
-    let (mut outputs, mut states) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mut parts: [Vec<Tensor>; N] = std::array::from_fn(|_| Vec::with_capacity(n));
     for (i, net) in nets.iter().enumerate() {
-        let (o, s) = net.sequence(&slot(x, i)?, &slot(h0, i)?, &slot(masks, i)?, steps)?;
-        outputs.push(o);
-        states.push(s);
+        let outputs = run(net, &slot(x, i)?, &slot(h0, i)?, &slot(masks, i)?)?;
+        for (part, output) in parts.iter_mut().zip(outputs) {
+            part.push(output);
+        }
     }
-    let join = |parts: Vec<Tensor>| -> candle_core::Result<Tensor> {
-        let (rows, width) = parts[0].dims2()?;
-        Tensor::stack(&parts, 1)?.reshape((rows * n, width))
-    };
-    Ok((join(outputs)?, join(states)?))
+    let mut joined = Vec::with_capacity(N);
+    for part in parts {
+        let (rows, width) = part[0].dims2()?;
+        joined.push(Tensor::stack(&part, 1)?.reshape((rows * n, width))?);
+    }
+    joined
+        .try_into()
+        .map_err(|_| candle_core::Error::Msg("per-slot pass: a part went missing".into()))
 }
 
 /// How the critic's output maps to a value in reward units: v = std · output + mean. The learner
@@ -659,6 +729,54 @@ mod tests {
         a.params.write_flat(&mut wa).unwrap();
         b.params.write_flat(&mut wb).unwrap();
         assert_eq!(wa, wb);
+    }
+
+    #[test]
+    fn inference_records_no_graph_and_training_reaches_every_parameter() {
+        for sharing in [Sharing::Shared, Sharing::PerAgent { slots: 2 }] {
+            let net = ActorCritic::new(SHAPE, &unit_scales(), sharing, 4).unwrap();
+            let dev = &Device::Cpu;
+            let (steps, batch) = (3, 4);
+            let rows = steps * batch;
+            let x = Tensor::randn(0f32, 1.0, (rows, 18), dev).unwrap();
+            let shared = Tensor::randn(0f32, 1.0, (rows, 72), dev).unwrap();
+            let h0 = Tensor::randn(0f32, 1.0, (batch, HIDDEN), dev).unwrap();
+            let masks = Tensor::ones((rows, 1), DType::F32, dev).unwrap();
+            let (logits, states) = net.actor_sequence(&x, &h0, &masks, steps).unwrap();
+            let (values, _) = net.critic_sequence(&shared, &h0, &masks, steps).unwrap();
+            for t in [&logits, &states, &values] {
+                assert!(!t.track_op(), "{sharing:?}: inference recorded a graph");
+            }
+            let trained = [
+                (
+                    "actor",
+                    logits,
+                    net.actor_training(&x, &h0, &masks, steps).unwrap(),
+                ),
+                (
+                    "critic",
+                    values,
+                    net.critic_training(&shared, &h0, &masks, steps).unwrap(),
+                ),
+            ];
+            for (network, inferred, trained) in trained {
+                let difference = (&inferred - &trained).unwrap().abs().unwrap();
+                let largest = difference.max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert_eq!(largest, 0.0, "{sharing:?}: {network} outputs differ");
+                let grads = trained
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                for (name, var) in net.params.names().iter().zip(net.params.vars()) {
+                    if name.starts_with(network) {
+                        assert!(grads.get(var.as_tensor()).is_some(), "{sharing:?}: {name}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -394,7 +394,8 @@ impl Network {
     /// The network over a time-major chunk: `x` (T·B, I) with row t·B + b for step t of
     /// sequence b, `h0` (B, H) the states before step 0, `masks` (T·B, 1), 0 where an episode
     /// starts, `parameters` the flat parameter tensor. Returns the outputs (T·B, out), which
-    /// carry the gradient, and the GRU states after every step (T·B, H), which do not.
+    /// carry the gradient of whichever inputs track one, and the GRU states after every step
+    /// (T·B, H), which do not.
     pub fn sequence(
         &self,
         x: &Tensor,
@@ -402,6 +403,34 @@ impl Network {
         parameters: &Tensor,
         masks: &Tensor,
     ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (outputs, states) = self.run(x, h0, parameters, masks, true)?;
+        let Some(states) = states else {
+            candle_core::bail!("{OP}: the forward left no states");
+        };
+        let states = Tensor::from_vec(states, (x.dim(0)?, self.shape.hidden), x.device())?;
+        Ok((outputs, states))
+    }
+
+    /// The outputs alone, as [`Network::sequence`] gives them: what a training pass needs,
+    /// without copying out the states.
+    pub fn outputs(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        parameters: &Tensor,
+        masks: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        Ok(self.run(x, h0, parameters, masks, false)?.0)
+    }
+
+    fn run(
+        &self,
+        x: &Tensor,
+        h0: &Tensor,
+        parameters: &Tensor,
+        masks: &Tensor,
+        with_states: bool,
+    ) -> candle_core::Result<(Tensor, Option<Vec<f32>>)> {
         let NetworkShape { inputs, hidden, .. } = self.shape;
         let (rows, width) = x.dims2()?;
         let (batch, state_width) = h0.dims2()?;
@@ -421,7 +450,7 @@ impl Network {
         if masks.len() != rows {
             candle_core::bail!("{OP}: {} masks for {rows} rows", masks.len());
         }
-        let states = Arc::new(Mutex::new(None));
+        let states = with_states.then(|| Arc::new(Mutex::new(None)));
         let op = Forward {
             network: Network {
                 shape: self.shape,
@@ -438,11 +467,10 @@ impl Network {
         let outputs =
             x.contiguous()?
                 .apply_op3(&h0.contiguous()?, &parameters.contiguous()?, op)?;
-        let states = states.lock().map_err(|_| poisoned())?.take();
-        let Some(states) = states else {
-            candle_core::bail!("{OP}: the forward left no states");
+        let states = match states {
+            Some(slot) => slot.lock().map_err(|_| poisoned())?.take(),
+            None => None,
         };
-        let states = Tensor::from_vec(states, (rows, hidden), x.device())?;
         Ok((outputs, states))
     }
 }
@@ -455,8 +483,8 @@ struct Forward {
     masks: Vec<f32>,
     keep: bool,
     kept: Mutex<Option<Workspace>>,
-    /// The GRU states of the forward, for [`Network::sequence`] to return.
-    states: Arc<Mutex<Option<Vec<f32>>>>,
+    /// Where the forward leaves a copy of its GRU states, when [`Network::sequence`] asks.
+    states: Option<Arc<Mutex<Option<Vec<f32>>>>>,
 }
 
 impl Forward {
@@ -525,8 +553,10 @@ impl CustomOp3 for Forward {
         let rows = self.masks.len();
         let mut outputs = vec![0f32; rows * call.shape.outputs];
         workspace.forward(&call, x, h0, &parameters, &mut outputs);
-        let states = workspace.gru.states[..rows * call.shape.hidden].to_vec();
-        *self.states.lock().map_err(|_| poisoned())? = Some(states);
+        if let Some(slot) = &self.states {
+            let states = workspace.gru.states[..rows * call.shape.hidden].to_vec();
+            *slot.lock().map_err(|_| poisoned())? = Some(states);
+        }
         if self.keep {
             *self.kept.lock().map_err(|_| poisoned())? = Some(workspace);
         } else {

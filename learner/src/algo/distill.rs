@@ -357,7 +357,7 @@ impl Distiller {
         let pick = |t: &Tensor| t.index_select(&rows, 0);
         let active = pick(&memory.active)?;
         let count = active.sum_all()?.to_scalar::<f32>()?;
-        let (logits, _) = self.net.actor_sequence(
+        let logits = self.net.actor_training(
             &pick(&memory.obs)?,
             &memory.h0.index_select(&starts, 0)?,
             &pick(&memory.masks)?,

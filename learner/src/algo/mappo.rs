@@ -767,7 +767,7 @@ impl Half {
         let scalar = |t: &Tensor| t.to_scalar::<f32>().map(|x| x as f64);
         let loss = match self {
             Half::Actor => {
-                let (logits, _) = net.actor_sequence(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
+                let logits = net.actor_training(&mb.obs, &mb.actor_h0, &mb.masks, mb.steps)?;
                 let log_probs = log_softmax(&logits)?;
                 let new_log_prob = log_probs.gather(&mb.actions, D::Minus1)?;
                 let entropy = (log_probs.exp()? * &log_probs)?
@@ -797,8 +797,8 @@ impl Half {
                 (&policy_loss - (&entropy_mean * c.entropy_coef as f64)?)?
             }
             Half::Critic => {
-                let (values, _) =
-                    net.critic_sequence(&mb.shared_obs, &mb.critic_h0, &mb.masks, mb.steps)?;
+                let values =
+                    net.critic_training(&mb.shared_obs, &mb.critic_h0, &mb.masks, mb.steps)?;
                 let values_clipped =
                     (&mb.old_values + (&values - &mb.old_values)?.clamp(-eps, eps)?)?;
                 let delta = c.huber_delta as f64;
