@@ -450,10 +450,7 @@ impl ActorCritic {
         masks: &Tensor,
         steps: usize,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        let [logits, states] = per_slot(&self.actors, x, h0, masks, |net, x, h0, m| {
-            net.sequence(x, h0, m, steps)
-        })?;
-        Ok((logits, states))
+        inference(&self.actors, x, h0, masks, steps)
     }
 
     /// The critic likewise: values (normalized, see [`ValueScale`]) and states.
@@ -464,10 +461,7 @@ impl ActorCritic {
         masks: &Tensor,
         steps: usize,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        let [values, states] = per_slot(&self.critics, x, h0, masks, |net, x, h0, m| {
-            net.sequence(x, h0, m, steps)
-        })?;
-        Ok((values, states))
+        inference(&self.critics, x, h0, masks, steps)
     }
 
     /// The actor's logits over the same inputs, carrying the gradient of its parameters: for
@@ -479,10 +473,7 @@ impl ActorCritic {
         masks: &Tensor,
         steps: usize,
     ) -> candle_core::Result<Tensor> {
-        let [logits] = per_slot(&self.actors, x, h0, masks, |net, x, h0, m| {
-            net.training_outputs(x, h0, m, steps)
-        })?;
-        Ok(logits)
+        training(&self.actors, x, h0, masks, steps)
     }
 
     /// The critic's values likewise.
@@ -493,10 +484,7 @@ impl ActorCritic {
         masks: &Tensor,
         steps: usize,
     ) -> candle_core::Result<Tensor> {
-        let [values] = per_slot(&self.critics, x, h0, masks, |net, x, h0, m| {
-            net.training_outputs(x, h0, m, steps)
-        })?;
-        Ok(values)
+        training(&self.critics, x, h0, masks, steps)
     }
 
     /// A (rows, width) tensor from a row-major slice.
@@ -509,6 +497,34 @@ impl ActorCritic {
         let m: Vec<f32> = reset.iter().map(|&r| if r { 0.0 } else { 1.0 }).collect();
         Tensor::from_vec(m, (reset.len(), 1), &self.device)
     }
+}
+
+/// [`RecurrentNet::sequence`] of `nets` (one, or one per slot): outputs and states.
+fn inference(
+    nets: &[RecurrentNet],
+    x: &Tensor,
+    h0: &Tensor,
+    masks: &Tensor,
+    steps: usize,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let [outputs, states] = per_slot(nets, x, h0, masks, |net, x, h0, m| {
+        net.sequence(x, h0, m, steps)
+    })?;
+    Ok((outputs, states))
+}
+
+/// [`RecurrentNet::training_outputs`] of `nets`.
+fn training(
+    nets: &[RecurrentNet],
+    x: &Tensor,
+    h0: &Tensor,
+    masks: &Tensor,
+    steps: usize,
+) -> candle_core::Result<Tensor> {
+    let [outputs] = per_slot(nets, x, h0, masks, |net, x, h0, m| {
+        net.training_outputs(x, h0, m, steps)
+    })?;
+    Ok(outputs)
 }
 
 /// Runs `nets` over a batch with `run` (a pass giving `N` tensors of one row per batch row):
