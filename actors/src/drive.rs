@@ -187,7 +187,7 @@ impl VehicleRuntime {
         period_s: Option<f64>,
         sample_seed: Option<u64>,
     ) -> Result<Self, DriveError> {
-        let layout = ObsLayout::new(config.slots());
+        let layout = config.obs_layout();
         if agent >= layout.slots() {
             return Err(DriveError::Agent {
                 agent,
@@ -356,6 +356,7 @@ impl VehicleRuntime {
             row[layout.neighbour(slot)].fill(0.0);
         }
         row[layout.destination()].copy_from_slice(&destination);
+        layout.write_team_destination(row);
         row[layout.lidar()].copy_from_slice(&lidar_block);
         Ok(())
     }
@@ -565,15 +566,22 @@ mod tests {
 
     /// The runtime rebuilds the simulator's observation row from a message, with the lidar as
     /// its shortest return or as the whole scan, for every agent over steps of an episode among
-    /// obstacles.
+    /// obstacles, with and without the team's destination block.
     #[test]
     fn a_message_becomes_the_simulators_observation_row() {
-        let config = SimConfig::default();
+        for team_destination in [false, true] {
+            let mut config = SimConfig::default();
+            config.observation.team_destination = team_destination;
+            message_rows_match_the_simulators(&config);
+        }
+    }
+
+    fn message_rows_match_the_simulators(config: &SimConfig) {
         let params = Arc::new(sim::WorldParams::new(config.clone()).unwrap());
         let mut runtimes: Vec<VehicleRuntime> = (0..4)
             .map(|i| {
                 let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
-                VehicleRuntime::new(net, &config, i, None, Some(1)).unwrap()
+                VehicleRuntime::new(net, config, i, None, Some(1)).unwrap()
             })
             .collect();
         let mut world = World::new(Arc::clone(&params), 4, 12).unwrap();

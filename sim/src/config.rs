@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 use crate::error::{Error, Result};
+use crate::observation::ObsLayout;
 
 /// The whole simulator configuration (one TOML document).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -39,6 +40,11 @@ pub struct SimConfig {
 pub struct ObservationConfig {
     /// Which neighbour slot each other agent fills. (default: `by_index`.)
     pub neighbour_order: NeighbourOrder,
+    /// Adds the destination as seen from the team's centroid, which each agent estimates from
+    /// the neighbours it hears (`sim::observation`): the way the team's navigation term measures
+    /// (`reward.navigation = "centroid"`), which an agent's own bearing to the destination no
+    /// longer gives once the agent has passed the destination point. (default: false.)
+    pub team_destination: bool,
 }
 
 /// The order of the neighbour slots of an observation.
@@ -619,6 +625,11 @@ impl SimConfig {
         self.max_agents.unwrap_or(self.agents)
     }
 
+    /// The layout of one agent's observation under this configuration.
+    pub fn obs_layout(&self) -> ObsLayout {
+        ObsLayout::new(self.slots(), self.observation.team_destination)
+    }
+
     /// Obstacle density of a curriculum level, per m².
     pub fn density(&self, level: usize) -> Result<f32> {
         self.curriculum
@@ -928,6 +939,12 @@ impl SimConfig {
         non_negative("sensing.range_noise_std", n.range_noise_std)?;
         non_negative("sensing.bearing_noise_std", n.bearing_noise_std)?;
         probability("sensing.link_dropout", n.link_dropout)?;
+        check(
+            !c.observation.team_destination || c.scenario.task == Task::Formation,
+            "observation.team_destination",
+            true,
+            "adds the formation task's destination seen from the team's centroid; scenario.task = \"leader_follower\" gives each follower its own target",
+        )?;
         Ok(())
     }
 }

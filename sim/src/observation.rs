@@ -1,16 +1,26 @@
 //! The observation layout (paper §II-B): everything relative, in the observing agent's frame.
 //!
-//! Agent i's observation, for N_max slots, is `width() = 4·(N_max − 1) + 6` floats:
+//! Agent i's observation, for N_max slots, is `width() = 4·(N_max − 1) + 6` floats (+ 3 with
+//! `observation.team_destination`):
 //!
 //! | offset                 | len            | content                                                    |
 //! |------------------------|----------------|------------------------------------------------------------|
 //! | `neighbour(k)`         | 4 per slot     | other agent k (agents j ≠ i in index order): d_ij, cos θ_ij, sin θ_ij, present |
 //! | `destination()`        | 3              | D_i, cos Θ_i, sin Θ_i                                      |
+//! | `team_destination()`   | 3 or none      | the destination seen from the team's centroid: D̄_i, cos Θ̄_i, sin Θ̄_i |
 //! | `lidar()`              | 3              | d_im = min of the scan, cos θ_im, sin θ_im                 |
 //!
 //! Distances are in m, bearings relative to the agent's heading. A slot whose agent is absent
 //! (disconnected, beyond the team, or dropped by the link) is all zeros, `present` = 0. A scan
 //! with no return reads (R, 0, 0). An absent agent's whole row is zeros and its active mask 0.
+//!
+//! The team's destination block is computed from the row's own relative readings, so it needs
+//! no sensing beyond the paper's §II-B: with p_j = d_ij (cos θ_ij, sin θ_ij) for each neighbour
+//! heard and p_i = 0, the centroid estimate is c̄ = Σ p / (1 + heard), and the block is the
+//! range and bearing of D_i (cos Θ_i, sin Θ_i) − c̄. It is the way the centroid-based navigation
+//! term measures (`reward.navigation = "centroid"`, `navigation_credit = "own_move"`), which
+//! the agent's own bearing stops giving once the agent has passed the destination point
+//! (docs/experiments/one-recipe.md, "The shape loosens near the destination").
 //!
 //! Bearings are encoded as (cos, sin) rather than an angle: the pair is continuous where the
 //! angle wraps at ±π (a neighbour straight behind would otherwise flip between −π and π), is
@@ -46,15 +56,20 @@ pub const DESTINATION_WIDTH: usize = 3;
 /// Floats of the lidar block: shortest return, cos, sin.
 pub const LIDAR_WIDTH: usize = 3;
 
-/// Offsets of one agent's observation for a given number of slots.
+/// Offsets of one agent's observation for a given number of slots, with or without the team's
+/// destination block (`SimConfig::obs_layout` reads both from a configuration).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ObsLayout {
     slots: usize,
+    team_destination: bool,
 }
 
 impl ObsLayout {
-    pub fn new(slots: usize) -> Self {
-        ObsLayout { slots }
+    pub fn new(slots: usize, team_destination: bool) -> Self {
+        ObsLayout {
+            slots,
+            team_destination,
+        }
     }
 
     /// N_max.
@@ -80,10 +95,49 @@ impl ObsLayout {
         start..start + DESTINATION_WIDTH
     }
 
+    /// The block of the destination seen from the team's centroid, if the layout has one.
+    pub fn team_destination(&self) -> Option<Range<usize>> {
+        let start = self.destination().end;
+        self.team_destination
+            .then_some(start..start + DESTINATION_WIDTH)
+    }
+
     /// The lidar block.
     pub fn lidar(&self) -> Range<usize> {
-        let start = self.destination().end;
+        let start = self
+            .team_destination()
+            .map_or(self.destination().end, |block| block.end);
         start..start + LIDAR_WIDTH
+    }
+
+    /// Fills the team's destination block of one observation row (if the layout has one) from
+    /// the row's neighbour and destination blocks, as the module documentation writes it.
+    pub fn write_team_destination(&self, row: &mut [f32]) {
+        let Some(block) = self.team_destination() else {
+            return;
+        };
+        let point = |b: &[f32]| [b[0] * b[1], b[0] * b[2]];
+        let (mut sum, mut members) = ([0.0f32; 2], 1.0f32);
+        for k in 0..self.slots - 1 {
+            let neighbour = &row[self.neighbour(k)];
+            if neighbour[3] == 1.0 {
+                let [x, y] = point(neighbour);
+                sum = [sum[0] + x, sum[1] + y];
+                members += 1.0;
+            }
+        }
+        let destination = point(&row[self.destination()]);
+        let (dx, dy) = (
+            destination[0] - sum[0] / members,
+            destination[1] - sum[1] / members,
+        );
+        let d = length(dx, dy);
+        let bearing = if d > 0.0 {
+            [dx / d, dy / d]
+        } else {
+            [1.0, 0.0]
+        };
+        row[block].copy_from_slice(&[d, bearing[0], bearing[1]]);
     }
 
     /// Floats of one agent's observation.
@@ -107,6 +161,9 @@ impl ObsLayout {
             scales[self.neighbour(k).start] = 1.0 / lengths.neighbour;
         }
         scales[self.destination().start] = 1.0 / lengths.destination;
+        if let Some(block) = self.team_destination() {
+            scales[block.start] = 1.0 / lengths.destination;
+        }
         scales[self.lidar().start] = 1.0 / lengths.lidar;
         scales
     }
@@ -256,6 +313,7 @@ impl ObservationWriter {
                 }
                 let dest = relative(scene.destination, rng);
                 row[layout.destination()].copy_from_slice(&dest);
+                layout.write_team_destination(row);
             }
 
             let lidar_block = match scene.lidar_nearest[i] {

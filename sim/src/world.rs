@@ -83,7 +83,7 @@ impl WorldParams {
             .collect();
         schedule.sort_unstable();
         let lidar = Lidar::new(config.lidar.rays, config.lidar.range);
-        let layout = ObsLayout::new(config.slots());
+        let layout = config.obs_layout();
         Ok(WorldParams {
             kinematics: Kinematics::new(&config.vehicle),
             actions: ActionTable::new(&config.vehicle),

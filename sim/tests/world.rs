@@ -187,6 +187,69 @@ fn observation_holds_range_and_bearing_in_the_agents_frame() {
 }
 
 #[test]
+fn the_team_destination_is_the_destination_seen_from_the_centroid_of_the_agents_heard() {
+    let world_with = |link_dropout: f32| {
+        let mut config = SimConfig::default();
+        config.observation.team_destination = true;
+        config.sensing.link_dropout = link_dropout;
+        let mut world = World::new(params(config), 0, 1).unwrap();
+        let vehicles = [
+            (0.3, -1.2, 0.4),
+            (2.1, 0.5, -2.0),
+            (-0.7, 1.9, 1.1),
+            (1.4, -2.6, 3.0),
+        ]
+        .map(|(x, y, theta)| VehicleState {
+            theta,
+            ..at_rest(x, y)
+        });
+        world.place(&vehicles, &[], [41.0, 3.5]).unwrap();
+        (world, vehicles)
+    };
+
+    // Everyone heard: the destination less the centroid of all four (MPE bodies are centred on
+    // their state), turned into each agent's frame.
+    let (mut world, vehicles) = world_with(0.0);
+    let b = observe(&mut world);
+    let layout = world.params().layout;
+    assert_eq!(layout.width(), 4 * 3 + 9);
+    let centroid = vehicles
+        .iter()
+        .fold([0.0, 0.0], |c, v| [c[0] + v.x / 4.0, c[1] + v.y / 4.0]);
+    let (dx, dy) = (41.0 - centroid[0], 3.5 - centroid[1]);
+    for (i, v) in vehicles.iter().enumerate() {
+        let row = &b.obs[i * layout.width()..(i + 1) * layout.width()];
+        let block = &row[layout.team_destination().unwrap()];
+        let d = dx.hypot(dy);
+        let bearing = dy.atan2(dx) - v.theta;
+        let expected = [d, bearing.cos(), bearing.sin()];
+        for (got, want) in block.iter().zip(expected) {
+            assert!(
+                (got - want).abs() < 1e-4,
+                "agent {i}: {block:?} vs {expected:?}"
+            );
+        }
+        // The lidar block moved behind it.
+        let nearest = world.lidar_nearest(i).map_or(2.0, |hit| hit.distance);
+        assert_eq!(row[layout.lidar()][0], nearest, "agent {i}");
+    }
+
+    // No one heard: the team is the agent alone, and the block is its own destination.
+    let (mut world, _) = world_with(1.0);
+    let b = observe(&mut world);
+    for i in 0..4 {
+        let row = &b.obs[i * layout.width()..(i + 1) * layout.width()];
+        let (own, team) = (
+            &row[layout.destination()],
+            &row[layout.team_destination().unwrap()],
+        );
+        for (a, b) in own.iter().zip(team) {
+            assert!((a - b).abs() < 1e-4, "agent {i}: {own:?} vs {team:?}");
+        }
+    }
+}
+
+#[test]
 fn the_lidar_sees_other_agents_bodies() {
     let p = params(paper_config());
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
@@ -532,6 +595,7 @@ fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
         },
         observation: sim::config::ObservationConfig {
             neighbour_order: order,
+            ..Default::default()
         },
         ..paper_config()
     };
@@ -557,7 +621,7 @@ fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
     assert_eq!(packed_blocks[2], zero);
     assert_eq!(packed_blocks[3], zero);
     assert_eq!(packed_blocks[0][3], 1.0);
-    let rest = ObsLayout::new(5).destination().start;
+    let rest = ObsLayout::new(5, false).destination().start;
     assert_eq!(
         packed[rest..],
         by_index[rest..],
@@ -725,7 +789,7 @@ fn every_slot_of_the_output_buffers_is_written() {
     assert!(shared.iter().all(|x| x.is_finite()), "shared observations");
     assert!(rewards.iter().all(|x| x.is_finite()), "rewards");
     assert!(dones.iter().all(|&d| d <= 2), "dones");
-    let layout = ObsLayout::new(5);
+    let layout = ObsLayout::new(5, false);
     for env in 0..13 {
         for slot in 3..5 {
             let row = (env * 5 + slot) * layout.width();
@@ -1024,6 +1088,18 @@ mod config_errors {
         assert!(
             e.contains("cruise_fraction = inf"),
             "says how to pay alike at any speed: {e}"
+        );
+    }
+
+    #[test]
+    fn a_team_destination_in_the_leader_follower_task_is_refused() {
+        let e = error_of(&reward_table(
+            "",
+            &format!("{FOLLOWER}[observation]\nteam_destination = true\n"),
+        ));
+        assert!(
+            e.contains("observation.team_destination") && e.contains("leader_follower"),
+            "{e}"
         );
     }
 

@@ -509,7 +509,7 @@ pub fn layout_description(config: &sim::SimConfig) -> String {
         "{} agents, {} observation slots of {} floats, {} actions",
         config.agents,
         config.slots(),
-        sim::ObsLayout::new(config.slots()).width(),
+        config.obs_layout().width(),
         config.vehicle.actions.len()
     )
 }

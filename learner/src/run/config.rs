@@ -8,7 +8,7 @@ use std::path::Path;
 
 use actors::policy::HIDDEN;
 use shm_schema::rollout_chunk::{ChunkDims, ChunkLayout, flags};
-use sim::{ObsLayout, SimConfig};
+use sim::SimConfig;
 
 use crate::algo::curriculum::CurriculumPlan;
 use crate::algo::distill::DistillConfig;
@@ -294,7 +294,7 @@ impl RunConfig {
     /// `shm_schema::rollout_chunk::flags`.
     pub fn chunk_dims(&self, flags: u32) -> ChunkDims {
         let r = &self.rollout;
-        let layout = ObsLayout::new(self.sim.slots());
+        let layout = self.sim.obs_layout();
         ChunkDims {
             steps: r.chunk_steps as u32,
             envs: r.envs_per_actor() as u32,
