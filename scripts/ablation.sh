@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# What each ingredient of the default recipe buys: trains the default 4-agent square at level 0
-# for 1 M env steps with the whole recipe and with each ingredient put back to the paper's form
-# (or the reference's update) in turn, for every training seed, evaluates every final policy on
+# What each ingredient of the default recipe buys: trains a team (the 4-agent square; AGENTS=3
+# the triangle, AGENTS=5 the pentagon, all of side 4 m) at level 0 for 1 M env steps with the
+# whole recipe and with each ingredient put back to the paper's form (or the reference's update)
+# in turn, for every training seed, evaluates every final policy on
 # 40 episodes of eval seed 9000, and prints one Markdown table: E/G over the second half and on
 # the approach, progress, collision-free rate — mean and worst over the seeds.
 #
-#   SEEDS="0 1 2 3 4" VARIANTS="recipe alpha-5 no-cruise" scripts/ablation.sh [OUT_DIR]
+#   SEEDS="0 1 2 3 4" VARIANTS="recipe alpha-5 no-cruise" AGENTS=4 scripts/ablation.sh [OUT_DIR]
 #
 # Runs go one after another (each uses every core; ~6 min each on the 2-core machine). OUT_DIR
 # (default runs/ablation) keeps the run directories and the table (table.md); a run whose
@@ -14,6 +15,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 seeds="${SEEDS:-0 1 2 3 4}"
+agents="${AGENTS:-4}"
 all_variants="recipe alpha-5 no-cruise linear-penalty team-formation-credit team-navigation-credit one-minibatch constant-lr"
 variants="${VARIANTS:-$all_variants}"
 out="${1:-runs/ablation}"
@@ -44,10 +46,10 @@ done
 
 for variant in $variants; do
   read -r file table line <<<"$(change "$variant")" || true
-  : > "$out/$variant.sim.toml"
+  echo "agents = $agents" > "$out/$variant.sim.toml"
   : > "$out/$variant.train.toml"
   if [ -n "${file:-}" ]; then
-    printf '%s\n%s\n' "$table" "$line" > "$out/$variant.$file.toml"
+    printf '%s\n%s\n' "$table" "$line" >> "$out/$variant.$file.toml"
   fi
   for seed in $seeds; do
     run="$out/$variant-seed$seed"
