@@ -187,7 +187,7 @@ impl VehicleRuntime {
         period_s: Option<f64>,
         sample_seed: Option<u64>,
     ) -> Result<Self, DriveError> {
-        let layout = config.obs_layout();
+        let layout = ObsLayout::of(config);
         if agent >= layout.slots() {
             return Err(DriveError::Agent {
                 agent,

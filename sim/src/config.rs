@@ -10,7 +10,6 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::observation::ObsLayout;
 
 /// The whole simulator configuration (one TOML document).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -623,11 +622,6 @@ impl SimConfig {
     /// Observation slots N_max.
     pub fn slots(&self) -> usize {
         self.max_agents.unwrap_or(self.agents)
-    }
-
-    /// The layout of one agent's observation under this configuration.
-    pub fn obs_layout(&self) -> ObsLayout {
-        ObsLayout::new(self.slots(), self.observation.team_destination)
     }
 
     /// Obstacle density of a curriculum level, per m².

@@ -44,7 +44,7 @@ use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64Mcg;
 use std::ops::Range;
 
-use crate::config::{NeighbourOrder, SensingConfig};
+use crate::config::{NeighbourOrder, SensingConfig, SimConfig};
 use crate::kinematics::{VehicleState, length};
 use crate::leader::VirtualLeader;
 use crate::lidar::NearestReturn;
@@ -57,7 +57,7 @@ pub const DESTINATION_WIDTH: usize = 3;
 pub const LIDAR_WIDTH: usize = 3;
 
 /// Offsets of one agent's observation for a given number of slots, with or without the team's
-/// destination block (`SimConfig::obs_layout` reads both from a configuration).
+/// destination block ([`ObsLayout::of`] reads both from a configuration).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ObsLayout {
     slots: usize,
@@ -70,6 +70,11 @@ impl ObsLayout {
             slots,
             team_destination,
         }
+    }
+
+    /// The layout of one agent's observation in a scenario.
+    pub fn of(config: &SimConfig) -> Self {
+        ObsLayout::new(config.slots(), config.observation.team_destination)
     }
 
     /// N_max.

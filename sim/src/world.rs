@@ -83,7 +83,7 @@ impl WorldParams {
             .collect();
         schedule.sort_unstable();
         let lidar = Lidar::new(config.lidar.rays, config.lidar.range);
-        let layout = config.obs_layout();
+        let layout = ObsLayout::of(&config);
         Ok(WorldParams {
             kinematics: Kinematics::new(&config.vehicle),
             actions: ActionTable::new(&config.vehicle),

@@ -509,7 +509,7 @@ pub fn layout_description(config: &sim::SimConfig) -> String {
         "{} agents, {} observation slots of {} floats, {} actions",
         config.agents,
         config.slots(),
-        config.obs_layout().width(),
+        sim::ObsLayout::of(config).width(),
         config.vehicle.actions.len()
     )
 }

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use actors::policy::HIDDEN;
 use shm_schema::rollout_chunk::{ChunkDims, ChunkLayout, flags};
-use sim::SimConfig;
+use sim::{ObsLayout, SimConfig};
 
 use crate::algo::curriculum::CurriculumPlan;
 use crate::algo::distill::DistillConfig;
@@ -294,7 +294,7 @@ impl RunConfig {
     /// `shm_schema::rollout_chunk::flags`.
     pub fn chunk_dims(&self, flags: u32) -> ChunkDims {
         let r = &self.rollout;
-        let layout = self.sim.obs_layout();
+        let layout = ObsLayout::of(&self.sim);
         ChunkDims {
             steps: r.chunk_steps as u32,
             envs: r.envs_per_actor() as u32,

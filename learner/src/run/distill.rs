@@ -31,8 +31,8 @@ use std::time::Instant;
 use actors::policy::ValueScale;
 use shm_schema::control::Mode;
 use shm_schema::rollout_chunk::{EpisodeRecord, flags};
-use sim::SimConfig;
 use sim::config::NeighbourOrder;
+use sim::{ObsLayout, SimConfig};
 
 use crate::algo::curriculum::{Curriculum, CurriculumPlan};
 use crate::algo::distill::{DistillConfig, Distiller, converged};
@@ -67,7 +67,7 @@ fn check_teachers(
     student: &SimConfig,
     origin: &str,
 ) -> anyhow::Result<()> {
-    let layout = |c: &SimConfig| (c.slots(), c.obs_layout().width(), c.vehicle.actions.len());
+    let layout = |c: &SimConfig| (c.slots(), ObsLayout::of(c).width(), c.vehicle.actions.len());
     let mut seen = BTreeMap::new();
     for ckpt in checkpoints {
         let teacher = &ckpt.config.sim;
