@@ -88,8 +88,15 @@ fn products(c: &mut Criterion) {
     let a: Vec<f32> = (0..len).map(|k| (k % 17) as f32 * 0.01).collect();
     let b: Vec<f32> = (0..len).map(|k| (k % 13) as f32 * 0.01).collect();
     let mut out = vec![0f32; len];
-    // The actor: 18 observation features, 7 actions; the critic: 72 shared features, 1 value.
-    for (name, inputs, outputs) in [("actor", 18, 7), ("critic", 72, 1)] {
+    // The default scenario's networks: the actor from one agent's observation to its actions,
+    // the critic from the shared observation to one value.
+    let scenario = sim::SimConfig::default();
+    let layout = sim::ObsLayout::of(&scenario);
+    let actions = scenario.vehicle.actions.len();
+    for (name, inputs, outputs) in [
+        ("actor", layout.width(), actions),
+        ("critic", layout.shared_width(), 1),
+    ] {
         let products = pass(inputs, outputs);
         group.throughput(Throughput::Elements(flops(&products)));
         group.bench_function(name, |bench| {

@@ -94,14 +94,15 @@ def test_a_trained_policy_holds_the_formation_a_random_one_does_not(repo):
 
 def test_sampling_is_seeded_and_mismatched_inputs_are_refused(repo):
     path = repo / "models" / "mpe-4-square.safetensors"
-    obs, _ = relform.VecEnv(num_envs=5, seed=3).reset()
+    policy = relform.load_policy(path)
+    obs, _ = relform.VecEnv(config=policy.scenario, num_envs=5, seed=3).reset()
     a1, _ = relform.load_policy(path, seed=4).predict(obs)
     a2, _ = relform.load_policy(path, seed=4).predict(obs)
     np.testing.assert_array_equal(a1, a2)
     assert a1.shape == (5, 4) and a1.dtype == np.int64
-    policy = relform.load_policy(path)
-    with pytest.raises(ValueError, match=r"obs has shape \[5, 4, 17\]"):
-        policy.predict(obs[:, :, :17])
+    short = obs.shape[2] - 1
+    with pytest.raises(ValueError, match=rf"obs has shape \[5, 4, {short}\]"):
+        policy.predict(obs[:, :, :short])
     with pytest.raises(ValueError, match="state has shape"):
         policy.predict(obs, np.zeros((5, 4, 3), dtype=np.float32))
     with pytest.raises(ValueError, match="episode_start has shape"):

@@ -33,8 +33,8 @@ pub struct SimConfig {
     pub observation: ObservationConfig,
 }
 
-/// How an agent's observation lays out the other agents.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+/// How an agent's observation lays out the other agents and what it holds beyond the paper's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ObservationConfig {
     /// Which neighbour slot each other agent fills. (default: `by_index`.)
@@ -42,8 +42,19 @@ pub struct ObservationConfig {
     /// Adds the destination as seen from the team's centroid, which each agent estimates from
     /// the neighbours it hears (`sim::observation`): the way the team's navigation term measures
     /// (`reward.navigation = "centroid"`), which an agent's own bearing to the destination no
-    /// longer gives once the agent has passed the destination point. (default: false.)
+    /// longer gives once the agent has passed the destination point. Part of relform's recipe
+    /// (docs/experiments/team-destination.md); `false` is the paper's observation. (default:
+    /// true.)
     pub team_destination: bool,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        ObservationConfig {
+            neighbour_order: NeighbourOrder::default(),
+            team_destination: true,
+        }
+    }
 }
 
 /// The order of the neighbour slots of an observation.
@@ -507,8 +518,8 @@ impl Default for CollisionMargins {
 /// typo (an extra zero) that would exhaust the machine, and [`SimConfig::validate`] refuses it
 /// by name.
 pub mod limits {
-    /// Agent slots N_max: every observation has 4·(N_max − 1) + 6 floats and the critic's
-    /// N_max times that.
+    /// Agent slots N_max: every observation has 4·(N_max − 1) + 9 floats (4·(N_max − 1) + 6
+    /// without the team's destination block) and the critic's N_max times that.
     pub const MAX_AGENTS: usize = 64;
     /// Control sub-steps per decision (the MVE setting uses 100).
     pub const MAX_SUBSTEPS: u32 = 10_000;
@@ -937,7 +948,7 @@ impl SimConfig {
             !c.observation.team_destination || c.scenario.task == Task::Formation,
             "observation.team_destination",
             true,
-            "adds the formation task's destination seen from the team's centroid; scenario.task = \"leader_follower\" gives each follower its own target",
+            "adds the formation task's destination seen from the team's centroid; scenario.task = \"leader_follower\" gives each follower its own target: set observation.team_destination = false",
         )?;
         Ok(())
     }

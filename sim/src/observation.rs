@@ -1,13 +1,13 @@
 //! The observation layout (paper §II-B): everything relative, in the observing agent's frame.
 //!
-//! Agent i's observation, for N_max slots, is `width() = 4·(N_max − 1) + 6` floats (+ 3 with
-//! `observation.team_destination`):
+//! Agent i's observation, for N_max slots, is `width() = 4·(N_max − 1) + 9` floats by default,
+//! and the paper's `4·(N_max − 1) + 6` with `observation.team_destination = false`:
 //!
 //! | offset                 | len            | content                                                    |
 //! |------------------------|----------------|------------------------------------------------------------|
 //! | `neighbour(k)`         | 4 per slot     | other agent k (agents j ≠ i in index order): d_ij, cos θ_ij, sin θ_ij, present |
 //! | `destination()`        | 3              | D_i, cos Θ_i, sin Θ_i                                      |
-//! | `team_destination()`   | 3 or none      | the destination seen from the team's centroid: D̄_i, cos Θ̄_i, sin Θ̄_i |
+//! | `team_destination()`   | 3 (default) or none | the destination seen from the team's centroid: D̄_i, cos Θ̄_i, sin Θ̄_i |
 //! | `lidar()`              | 3              | d_im = min of the scan, cos θ_im, sin θ_im                 |
 //!
 //! Distances are in m, bearings relative to the agent's heading. A slot whose agent is absent

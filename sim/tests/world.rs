@@ -5,8 +5,8 @@ use std::f32::consts::PI;
 use std::sync::Arc;
 
 use sim::config::{
-    FormationCredit, FormationPenalty, NavigationCredit, NavigationTarget, RewardConfig,
-    ScheduledDisconnection, SimConfig,
+    FormationCredit, FormationPenalty, NavigationCredit, NavigationTarget, ObservationConfig,
+    RewardConfig, ScheduledDisconnection, SimConfig,
 };
 use sim::controller::ObservationBuffers;
 use sim::kinematics::VehicleState;
@@ -14,10 +14,14 @@ use sim::lidar::Circle;
 use sim::{Done, ObsLayout, StepBuffers, VecEnv, World, WorldParams};
 
 /// The paper's setting: these tests check the paper's equations, which relform's default reward
-/// reshapes (docs/SIM.md).
+/// reshapes, on the paper's observation (docs/SIM.md).
 fn paper_config() -> SimConfig {
     SimConfig {
         reward: RewardConfig::paper(),
+        observation: ObservationConfig {
+            team_destination: false,
+            ..ObservationConfig::default()
+        },
         ..SimConfig::default()
     }
 }
@@ -593,9 +597,9 @@ fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
             ],
             ..Default::default()
         },
-        observation: sim::config::ObservationConfig {
+        observation: ObservationConfig {
             neighbour_order: order,
-            ..Default::default()
+            ..paper_config().observation
         },
         ..paper_config()
     };
@@ -789,7 +793,7 @@ fn every_slot_of_the_output_buffers_is_written() {
     assert!(shared.iter().all(|x| x.is_finite()), "shared observations");
     assert!(rewards.iter().all(|x| x.is_finite()), "rewards");
     assert!(dones.iter().all(|&d| d <= 2), "dones");
-    let layout = ObsLayout::new(5, false);
+    let layout = ObsLayout::of(&config);
     for env in 0..13 {
         for slot in 3..5 {
             let row = (env * 5 + slot) * layout.width();

@@ -29,13 +29,16 @@ use crate::algo::popart::{NormalizerState, ValueNormalization};
 use crate::run::config::RunConfig;
 use crate::run::transport::ActorCounts;
 
-/// Version of the checkpoint format. Formats 2 and 3 changed no layout, only the run
+/// Version of the checkpoint format. Formats 2 to 4 changed no layout, only the run
 /// configuration: format 1 was written while the reward's defaults were the paper's and MAPPO's
 /// the reference's, and by versions that left out keys added since, so its configuration is
 /// read with those defaults where it is silent ([`read_format_1_config`]); formats 1 and 2 name
 /// the cruise speed in m/s, `reward.cruise_speed`, which format 3 states as a fraction of
-/// `vehicle.v_max`, `reward.cruise_fraction` ([`with_cruise_as_fraction`]).
-pub const FORMAT: u32 = 3;
+/// `vehicle.v_max`, `reward.cruise_fraction` ([`with_cruise_as_fraction`]); formats 1 to 3 were
+/// written while observations had no team's destination block by default, so a configuration
+/// of theirs that does not name `observation.team_destination` is read without it
+/// ([`without_unnamed_team_destination`]).
+pub const FORMAT: u32 = 4;
 /// The checkpoint's file name in a run directory.
 pub const FILE_NAME: &str = "checkpoint.safetensors";
 const METADATA_KEY: &str = "relform";
@@ -249,6 +252,33 @@ fn with_cruise_as_fraction(config_toml: &str) -> anyhow::Result<String> {
         .collect())
 }
 
+/// A format-1 to -3 configuration as it was trained: without the team's destination block,
+/// the default since format 4, unless it names `observation.team_destination`. Rewritten as
+/// text before the configuration is read and validated (a leader-follower run must not be
+/// read with the block it refuses), as [`with_cruise_as_fraction`] is.
+fn without_unnamed_team_destination(config_toml: &str) -> anyhow::Result<String> {
+    const TABLE: &str = "[sim.observation]";
+    const OFF: &str = "team_destination = false";
+    let named: Named = toml::from_str(config_toml)?;
+    let observation = named.table(&["sim", "observation"]);
+    if observation.is_some_and(|keys| keys.contains_key("team_destination")) {
+        return Ok(config_toml.to_string());
+    }
+    if observation.is_none() {
+        return Ok(format!("{config_toml}\n{TABLE}\n{OFF}\n"));
+    }
+    Ok(config_toml
+        .lines()
+        .map(|line| {
+            if line.trim() == TABLE {
+                format!("{line}\n{OFF}\n")
+            } else {
+                format!("{line}\n")
+            }
+        })
+        .collect())
+}
+
 /// The keys a TOML document names, nested. Values other than tables are skipped unread: a
 /// `toml::Table` could not hold the u64 step counts beyond i64::MAX a configuration may carry.
 #[derive(Deserialize)]
@@ -338,8 +368,18 @@ impl Checkpoint {
         let state: TrainerState = serde_json::from_str(json).with_context(what)?;
         let origin = format!("{} (its configuration)", what());
         let config = match state.format {
-            1 => read_format_1_config(&with_cruise_as_fraction(&state.config_toml)?, &origin)?,
-            2 => RunConfig::from_toml(&with_cruise_as_fraction(&state.config_toml)?, &origin)?,
+            1 => read_format_1_config(
+                &with_cruise_as_fraction(&without_unnamed_team_destination(&state.config_toml)?)?,
+                &origin,
+            )?,
+            2 => RunConfig::from_toml(
+                &with_cruise_as_fraction(&without_unnamed_team_destination(&state.config_toml)?)?,
+                &origin,
+            )?,
+            3 => RunConfig::from_toml(
+                &without_unnamed_team_destination(&state.config_toml)?,
+                &origin,
+            )?,
             FORMAT => RunConfig::from_toml(&state.config_toml, &origin)?,
             other => bail!(
                 "{}: format {other}, this relform reads formats 1 to {FORMAT}",
@@ -882,6 +922,64 @@ mod tests {
             assert_eq!(
                 loaded.sim.reward.cruise_fraction, fraction,
                 "format {format}, {cruise_speed} m/s"
+            );
+            std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+        }
+    }
+
+    #[test]
+    fn formats_1_to_3_read_without_the_team_destination_unless_they_name_it() {
+        let saved = mappo(&sim::SimConfig::default(), 1);
+        let written = |sim: sim::SimConfig, observation: Option<toml::Table>| {
+            let mut config: toml::Table =
+                toml::from_str(&run_config(sim).to_toml().unwrap()).unwrap();
+            let sim = config["sim"].as_table_mut().unwrap();
+            match observation {
+                Some(table) => sim.insert("observation".into(), table.into()),
+                None => sim.remove("observation"),
+            };
+            toml::to_string(&config).unwrap()
+        };
+        let order_only = toml::toml! { neighbour_order = "by_index" };
+        let naming = |on: bool| toml::toml! { team_destination = on };
+        let leader_follower = sim::SimConfig::from_toml_str(
+            include_str!("../../../configs/leader-follower.toml"),
+            "configs/leader-follower.toml",
+        )
+        .unwrap();
+        for (format, sim, observation, expected) in [
+            (
+                1,
+                sim::SimConfig::default(),
+                Some(order_only.clone()),
+                false,
+            ),
+            (2, sim::SimConfig::default(), None, false),
+            (
+                3,
+                sim::SimConfig::default(),
+                Some(order_only.clone()),
+                false,
+            ),
+            (3, sim::SimConfig::default(), None, false),
+            (3, sim::SimConfig::default(), Some(naming(true)), true),
+            // A leader-follower run of before is read, not refused for a block it never had.
+            (3, leader_follower, Some(order_only.clone()), false),
+            (
+                FORMAT,
+                sim::SimConfig::default(),
+                Some(order_only.clone()),
+                true,
+            ),
+        ] {
+            let text = written(sim, observation.clone());
+            let path = saved_as(&saved, format, text, &format!("teamdest{format}"));
+            let loaded = Checkpoint::load(&path)
+                .unwrap_or_else(|e| panic!("format {format}, {observation:?}: {e:#}"))
+                .config;
+            assert_eq!(
+                loaded.sim.observation.team_destination, expected,
+                "format {format}, [sim.observation] {observation:?}"
             );
             std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
         }
