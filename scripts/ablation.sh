@@ -16,7 +16,7 @@ cd "$(dirname "$0")/.."
 
 seeds="${SEEDS:-0 1 2 3 4}"
 agents="${AGENTS:-4}"
-all_variants="recipe alpha-5 no-cruise linear-penalty team-formation-credit team-navigation-credit one-minibatch constant-lr"
+all_variants="recipe no-team-destination alpha-5 no-cruise linear-penalty team-formation-credit team-navigation-credit one-minibatch constant-lr"
 variants="${VARIANTS:-$all_variants}"
 out="${1:-runs/ablation}"
 mkdir -p "$out"
@@ -24,11 +24,12 @@ mkdir -p "$out"
 cargo build --release --quiet -p learner
 relform="${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"
 
-# The one change a variant makes: a scenario file's [reward] line or a training file's [mappo]
-# line, over the defaults.
+# The one change a variant makes: a scenario file's [reward] or [observation] line or a training
+# file's [mappo] line, over the defaults.
 change() {
   case "$1" in
     recipe) echo "" ;;
+    no-team-destination) echo "sim [observation] team_destination = false" ;;
     alpha-5) echo "sim [reward] alpha = 5.0" ;;
     no-cruise) echo "sim [reward] cruise_fraction = inf" ;;
     linear-penalty) echo 'sim [reward] formation_penalty = "normalized_error"' ;;
