@@ -379,8 +379,8 @@ mod eval {
             "3",
         ]);
         assert!(
-            err.contains("3 agents, 3 observation slots of 14 floats")
-                && err.contains("4 agents, 4 observation slots of 18 floats"),
+            err.contains("3 agents, 3 observation slots of 17 floats")
+                && err.contains("4 agents, 4 observation slots of 21 floats"),
             "{err}"
         );
     }

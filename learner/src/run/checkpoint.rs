@@ -941,7 +941,7 @@ mod tests {
             toml::to_string(&config).unwrap()
         };
         let order_only = toml::toml! { neighbour_order = "by_index" };
-        let naming = |on: bool| toml::toml! { team_destination = on };
+        let naming_it = toml::toml! { team_destination = true };
         let leader_follower = sim::SimConfig::from_toml_str(
             include_str!("../../../configs/leader-follower.toml"),
             "configs/leader-follower.toml",
@@ -962,7 +962,7 @@ mod tests {
                 false,
             ),
             (3, sim::SimConfig::default(), None, false),
-            (3, sim::SimConfig::default(), Some(naming(true)), true),
+            (3, sim::SimConfig::default(), Some(naming_it), true),
             // A leader-follower run of before is read, not refused for a block it never had.
             (3, leader_follower, Some(order_only.clone()), false),
             (
