@@ -8,7 +8,7 @@
 //! at the paper's defaults is a handful of the 60 rays.
 
 use parry2d::math::{Pose, Vector};
-use parry2d::query::{Ray, RayCast};
+use parry2d::query::{PointQuery, Ray, RayCast};
 use parry2d::shape::{Ball, Cuboid};
 use std::f32::consts::TAU;
 
@@ -45,6 +45,22 @@ impl Target {
         match self {
             Target::Circle(c) => c.radius,
             Target::Body { half_extents, .. } => half_extents[0].hypot(half_extents[1]),
+        }
+    }
+
+    /// Whether `point` lies inside (or on) the target.
+    fn contains(&self, point: [f32; 2]) -> bool {
+        let o = Vector::new(point[0], point[1]);
+        match self {
+            Target::Circle(c) => {
+                Ball::new(c.radius).contains_point(&Pose::translation(c.centre[0], c.centre[1]), o)
+            }
+            Target::Body {
+                centre,
+                heading,
+                half_extents,
+            } => Cuboid::new(Vector::new(half_extents[0], half_extents[1]))
+                .contains_point(&Pose::new(Vector::new(centre[0], centre[1]), *heading), o),
         }
     }
 }
@@ -86,6 +102,24 @@ impl Lidar {
     /// Bearing of ray k relative to the heading, in [−π, π).
     pub fn bearing(&self, ray: usize) -> f32 {
         wrap_angle(TAU * ray as f32 / self.rays() as f32)
+    }
+
+    /// The contact reading of a sensor at `origin` inside `target`: distance 0 along the ray
+    /// nearest the bearing of the target's centre, or `None` when `origin` is outside it.
+    ///
+    /// Inside, every ray returns 0 ([`Lidar::cast`]) and the shortest return's tie would go to
+    /// ray 0, straight ahead, whatever the obstacle's side: an agent that drove into one read
+    /// the same "0 ahead" until it came out (traced: 15–24 decision steps inside at level 4).
+    /// The centre's bearing is the one the shortest return had as the body reached the surface
+    /// from outside, so the reading stays continuous across it.
+    pub fn contact_ray(&self, origin: [f32; 2], heading: f32, target: &Target) -> Option<usize> {
+        let m = self.rays();
+        if m == 0 || !target.contains(origin) {
+            return None;
+        }
+        let c = target.centre();
+        let bearing = (c[1] - origin[1]).atan2(c[0] - origin[0]) - heading;
+        Some(((bearing / (TAU / m as f32)).round() as i64).rem_euclid(m as i64) as usize)
     }
 
     /// Casts the rays of the sensor at `origin` with `heading` that can reach `target`, calling

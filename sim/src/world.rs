@@ -779,9 +779,11 @@ impl World {
         }
         let mut nearest = Nearest::new(p.lidar.range());
         let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
-        self.for_each_lidar_target(i, |t| {
-            p.lidar
-                .cast(origin, heading, t, &mut |ray, d| nearest.offer(ray, d))
+        self.for_each_lidar_target(i, |t| match p.lidar.contact_ray(origin, heading, t) {
+            Some(ray) => nearest.offer(ray, 0.0),
+            None => p
+                .lidar
+                .cast(origin, heading, t, &mut |ray, d| nearest.offer(ray, d)),
         });
         nearest.get(&p.lidar)
     }

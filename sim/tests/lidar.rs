@@ -143,6 +143,29 @@ fn an_agent_inside_a_target_sees_it_at_zero_on_every_ray() {
 }
 
 #[test]
+fn the_contact_ray_points_at_the_centre_of_the_target_the_sensor_is_inside() {
+    let sut = Lidar::new(8, 2.0);
+    let circle = Target::Circle(Circle {
+        centre: [0.1, 0.3],
+        radius: 0.5,
+    });
+    // The centre lies at bearing atan2(0.3, 0.1) = 71.6° from +x: ray 2 (90°) is the nearest of
+    // eight 45° rays; with the heading at 90° it is 18.4° to the right, ray 0.
+    assert_eq!(sut.contact_ray([0.0, 0.0], 0.0, &circle), Some(2));
+    assert_eq!(sut.contact_ray([0.0, 0.0], FRAC_PI_2, &circle), Some(0));
+    assert_eq!(sut.contact_ray([0.0, -0.3], 0.0, &circle), None);
+    // A box turned by 90°: its long side runs along y, so (0, 0.8) is inside it and (0.3, 0) not.
+    let body = Target::Body {
+        centre: [0.0, 0.0],
+        heading: FRAC_PI_2,
+        half_extents: [1.0, 0.2],
+    };
+    assert_eq!(sut.contact_ray([0.0, 0.8], 0.0, &body), Some(6));
+    assert_eq!(sut.contact_ray([0.3, 0.0], 0.0, &body), None);
+    assert_eq!(Lidar::new(0, 2.0).contact_ray([0.0, 0.0], 0.0, &circle), None);
+}
+
+#[test]
 fn the_grid_yields_every_obstacle_within_reach() {
     let mut circles = Vec::new();
     let mut x = 0.37f32;

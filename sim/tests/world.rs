@@ -295,6 +295,50 @@ fn the_lidar_sees_other_agents_bodies() {
 }
 
 #[test]
+fn an_agent_inside_an_obstacle_reads_it_at_zero_toward_its_centre() {
+    let p = params(paper_config());
+    let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
+    let v = |x, y, theta| VehicleState {
+        x,
+        y,
+        theta,
+        v: 0.0,
+        steer: 0.0,
+    };
+    // An obstacle of radius 0.5 whose centre lies 0.3 m to the right of agent 0, which faces +x,
+    // and 0.7 m to the right of agent 1: agent 0's centre is inside it, agent 1's outside.
+    let obstacle = Circle {
+        centre: [0.0, -0.3],
+        radius: 0.5,
+    };
+    let far = |x| v(x, 10.0, 0.0);
+    world
+        .place(
+            &[v(0.0, 0.0, 0.0), v(5.0, 0.4, 0.0), far(-10.0), far(10.0)],
+            &[
+                obstacle,
+                Circle {
+                    centre: [5.0, -0.3],
+                    radius: 0.5,
+                },
+            ],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    observe(&mut world);
+    let ray = |bearing: f32| (bearing / (2.0 * PI / p.lidar.rays() as f32)).round();
+    // Inside: every ray returns 0, and the reading is the ray toward the centre, not ray 0.
+    let inside = world.lidar_nearest(0).expect("inside an obstacle");
+    assert_eq!(inside.distance, 0.0);
+    assert_eq!(ray(inside.bearing), ray(-PI / 2.0), "{inside:?}");
+    assert!(world.scan(0).iter().all(|&d| d == 0.0));
+    // Outside, the shortest return points the same way: the reading does not jump at the surface.
+    let outside = world.lidar_nearest(1).unwrap();
+    assert!((outside.distance - 0.2).abs() < 1e-4, "{outside:?}");
+    assert_eq!(ray(outside.bearing), ray(-PI / 2.0), "{outside:?}");
+}
+
+#[test]
 fn rewards_follow_equations_three_to_five() {
     let config = paper_config();
     let (alpha, beta) = (config.reward.alpha, config.reward.beta);
