@@ -109,15 +109,17 @@ impl Lidar {
     ///
     /// Inside, every ray returns 0 ([`Lidar::cast`]) and the shortest return's tie would go to
     /// ray 0, straight ahead, whatever the obstacle's side: an agent that drove into one read
-    /// the same "0 ahead" until it came out (traced: 15–24 decision steps inside at level 4).
+    /// the same "0 ahead" until it came out (traced at level 4: up to 24 decision steps).
     /// The centre's bearing is the one the shortest return had as the body reached the surface
     /// from outside, so the reading stays continuous across it.
     pub fn contact_ray(&self, origin: [f32; 2], heading: f32, target: &Target) -> Option<usize> {
         let m = self.rays();
-        if m == 0 || !target.contains(origin) {
+        let c = target.centre();
+        // The bounding circle first: most targets of a scan are well outside it.
+        let outside_bound = length(c[0] - origin[0], c[1] - origin[1]) > target.bounding_radius();
+        if m == 0 || outside_bound || !target.contains(origin) {
             return None;
         }
-        let c = target.centre();
         let bearing = (c[1] - origin[1]).atan2(c[0] - origin[0]) - heading;
         Some(((bearing / (TAU / m as f32)).round() as i64).rem_euclid(m as i64) as usize)
     }

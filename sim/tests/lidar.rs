@@ -162,7 +162,10 @@ fn the_contact_ray_points_at_the_centre_of_the_target_the_sensor_is_inside() {
     };
     assert_eq!(sut.contact_ray([0.0, 0.8], 0.0, &body), Some(6));
     assert_eq!(sut.contact_ray([0.3, 0.0], 0.0, &body), None);
-    assert_eq!(Lidar::new(0, 2.0).contact_ray([0.0, 0.0], 0.0, &circle), None);
+    assert_eq!(
+        Lidar::new(0, 2.0).contact_ray([0.0, 0.0], 0.0, &circle),
+        None
+    );
 }
 
 #[test]
