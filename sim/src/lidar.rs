@@ -115,8 +115,10 @@ impl Lidar {
     pub fn contact_ray(&self, origin: [f32; 2], heading: f32, target: &Target) -> Option<usize> {
         let m = self.rays();
         let c = target.centre();
-        // The bounding circle first: most targets of a scan are well outside it.
-        let outside_bound = length(c[0] - origin[0], c[1] - origin[1]) > target.bounding_radius();
+        // The bounding circle first, squared (no root on the step's path): most targets of a
+        // scan are well outside it.
+        let (dx, dy, r) = (c[0] - origin[0], c[1] - origin[1], target.bounding_radius());
+        let outside_bound = dx * dx + dy * dy > r * r;
         if m == 0 || outside_bound || !target.contains(origin) {
             return None;
         }

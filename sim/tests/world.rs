@@ -26,19 +26,24 @@ fn paper_config() -> SimConfig {
     }
 }
 
+/// A vehicle standing at (x, y) with heading theta.
+fn facing(x: f32, y: f32, theta: f32) -> VehicleState {
+    VehicleState {
+        x,
+        y,
+        theta,
+        v: 0.0,
+        steer: 0.0,
+    }
+}
+
 fn params(config: SimConfig) -> Arc<WorldParams> {
     Arc::new(WorldParams::new(config).expect("valid configuration"))
 }
 
 /// A vehicle standing at (x, y), heading along +x.
 fn at_rest(x: f32, y: f32) -> VehicleState {
-    VehicleState {
-        x,
-        y,
-        theta: 0.0,
-        v: 0.0,
-        steer: 0.0,
-    }
+    facing(x, y, 0.0)
 }
 
 fn observe(world: &mut World) -> ObservationBuffers {
@@ -49,13 +54,7 @@ fn observe(world: &mut World) -> ObservationBuffers {
 
 /// A scene with agents close enough to see each other and an obstacle in lidar range.
 fn scene() -> (Vec<VehicleState>, Vec<Circle>, [f32; 2]) {
-    let v = |x, y, theta| VehicleState {
-        x,
-        y,
-        theta,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = facing;
     (
         vec![
             v(0.0, 0.0, 0.3),
@@ -146,13 +145,7 @@ fn relative_observations_are_unchanged_when_the_world_is_rotated_and_translated(
 fn observation_holds_range_and_bearing_in_the_agents_frame() {
     let p = params(paper_config());
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
-    let v = |x, y, theta| VehicleState {
-        x,
-        y,
-        theta,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = facing;
     // Agent 0 at the origin facing +y; agent 1 three metres to its right (at +x).
     world
         .place(
@@ -257,13 +250,7 @@ fn the_team_destination_is_the_destination_seen_from_the_centroid_of_the_agents_
 fn the_lidar_sees_other_agents_bodies() {
     let p = params(paper_config());
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
-    let v = |x, y, theta| VehicleState {
-        x,
-        y,
-        theta,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = facing;
     // Agent 1's 0.2 m box sits 1.5 m straight ahead of agent 0: its near face is 1.4 m away.
     world
         .place(
@@ -298,13 +285,7 @@ fn the_lidar_sees_other_agents_bodies() {
 fn an_agent_inside_an_obstacle_reads_it_at_zero_toward_its_centre() {
     let p = params(paper_config());
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
-    let v = |x, y, theta| VehicleState {
-        x,
-        y,
-        theta,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = facing;
     // An obstacle of radius 0.5 whose centre lies 0.3 m to the right of agent 0, which faces +x,
     // and 0.7 m to the right of agent 1: agent 0's centre is inside it, agent 1's outside.
     let obstacle = Circle {
@@ -1235,13 +1216,7 @@ fn a_follower_tracks_its_fitted_slot_carried_by_the_leader() {
     );
     let p = params(config);
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
-    let v = |x, y, theta| VehicleState {
-        x,
-        y,
-        theta,
-        v: 0.0,
-        steer: 0.0,
-    };
+    let v = facing;
     let square = [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]];
     let headings = [0.0, PI / 2.0, PI, -PI / 2.0];
     let vehicles: Vec<_> = square
