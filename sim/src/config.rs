@@ -188,6 +188,10 @@ pub struct RewardConfig {
     /// δ_ij per pair of kinds: a collision is counted when the gap between two bodies (0 when
     /// they overlap) is at most the margin.
     pub margins: CollisionMargins,
+    /// How far beyond its margin r_avoid starts paying for a pair of bodies: −1 a step for
+    /// each body within δ_ij + clearance, where the collision count, the crash response and
+    /// every reported collision figure stay at δ_ij.
+    pub clearance: Clearances,
     /// Every agent learns from the team's reward, the mean of r_i over the active agents, rather
     /// than its own. (default: false, each agent's own r_i, which the own-slot and own-move
     /// credits below need. The paper's eq. 3 is one r for the team, its R_avoid a sum over all
@@ -475,6 +479,7 @@ impl RewardConfig {
             alpha: 5.0,
             beta: 10.0,
             margins: CollisionMargins::default(),
+            clearance: Clearances::none(),
             shared: true,
             navigation: NavigationTarget::Agent,
             cruise_fraction: f32::INFINITY,
@@ -487,20 +492,53 @@ impl RewardConfig {
 
 /// relform's reward, the one recipe that holds the formation for 3, 4 and 5 agents
 /// (docs/experiments/one-recipe.md): the paper's eq. 3 with α = 2, progress paid most at
-/// 90 % of v_max, the formation paid as −√(E/G), and each agent credited with its own slot and its
-/// own move along the centroid's way.
+/// 90 % of v_max, the formation paid as −√(E/G), each agent credited with its own slot and its
+/// own move along the centroid's way, and obstacles paid for from 0.1 m away.
 impl Default for RewardConfig {
     fn default() -> Self {
         RewardConfig {
             alpha: 2.0,
             beta: 10.0,
             margins: CollisionMargins::default(),
+            clearance: Clearances::default(),
             shared: false,
             navigation: NavigationTarget::Centroid,
             cruise_fraction: 0.9,
             formation_penalty: FormationPenalty::RootNormalizedError,
             formation_credit: FormationCredit::OwnSlot,
             navigation_credit: NavigationCredit::OwnMove,
+        }
+    }
+}
+
+/// The distances beyond the collision margins at which r_avoid starts paying, m, one per pair
+/// of kinds of entity. (Our addition: the paper pays for collisions only.)
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Clearances {
+    /// Agent–agent clearance. (default: 0; agents met only by grazing obstacles.)
+    pub agent_agent: f32,
+    /// Agent–obstacle clearance. (default: 0.1 m, ours: trained at contact, the main job's
+    /// team passed obstacles by grazing them with a front corner, 87.5–91.5 % of level-4
+    /// episodes collision-free; docs/experiments/clearance.md. The paper's: 0.)
+    pub agent_obstacle: f32,
+}
+
+impl Clearances {
+    /// No clearance: r_avoid pays for collisions only, as the paper's eq. 5 does.
+    pub fn none() -> Self {
+        Clearances {
+            agent_agent: 0.0,
+            agent_obstacle: 0.0,
+        }
+    }
+}
+
+impl Default for Clearances {
+    fn default() -> Self {
+        Clearances {
+            agent_agent: 0.0,
+            agent_obstacle: 0.1,
         }
     }
 }
@@ -868,6 +906,11 @@ impl SimConfig {
         }
         non_negative("reward.margins.agent_agent", r.margins.agent_agent)?;
         non_negative("reward.margins.agent_obstacle", r.margins.agent_obstacle)?;
+        non_negative("reward.clearance.agent_agent", r.clearance.agent_agent)?;
+        non_negative(
+            "reward.clearance.agent_obstacle",
+            r.clearance.agent_obstacle,
+        )?;
 
         let s = &c.scenario;
         positive("scenario.spawn_half_extent", s.spawn_half_extent)?;

@@ -12,7 +12,7 @@
 //!
 //! The paper numbers eq. 3 and 4; r_navi and R_avoid are defined in the text after them. The
 //! paper's α = 5 and β = 10 (§IV-C.3) with none of the variants below is
-//! [`RewardConfig::paper`]; relform's default is α = 2, β = 10 with all four of them
+//! [`RewardConfig::paper`]; relform's default is α = 2, β = 10 with all five of them
 //! ([`RewardConfig::default`]).
 //!
 //! Variants, each a `reward.*` key (ours; [`RewardParts::form`] and [`RewardParts::navi`]
@@ -27,7 +27,10 @@
 //!   agents: Σ e_i = E, so the team's mean of n·e_i/G is E/G;
 //! - `navigation_credit = "own_move"`: agent i's navigation term measures its own move
 //!   (c_i^t − c_i^{t−1})·u instead of r_navi ([`own_move`]), u the unit vector from the centroid
-//!   toward the destination as the step starts: the team's mean is the centroid's move along u.
+//!   toward the destination as the step starts: the team's mean is the centroid's move along u;
+//! - `clearance` c_ij: r_avoid,i counts the bodies with gap_ij ≤ δ_ij + c_ij, so passing closer
+//!   than the clearance costs what a collision does ([`RewardParts::avoid`] is then this count;
+//!   the collisions that statistics report stay those within δ_ij).
 //!
 //! The leader-follower task (`scenario.task = "leader_follower"`, the paper's RL baseline of
 //! §IV-C.2) pays each follower for tracking its target, its fitted slot carried by the virtual
@@ -43,7 +46,8 @@ pub struct RewardParts {
     pub form: f32,
     /// r_navi = D^{t−1} − D^t, m.
     pub navi: f32,
-    /// r_avoid = −(collisions this step).
+    /// r_avoid = −(bodies within margin plus `reward.clearance` this step): the paper's
+    /// −(collisions this step) at clearance 0.
     pub avoid: f32,
     /// What the agent learns from: r_form + α r_navi + β r_avoid in the formation task (r_navi
     /// paid most at `reward.cruise_fraction` of v_max and credited as `reward.navigation_credit` says, r_form
@@ -162,9 +166,10 @@ pub fn progress(distance_before: f32, distance_now: f32) -> f32 {
     distance_before - distance_now
 }
 
-/// r_avoid = −(collisions counted this step).
-pub fn avoidance(collisions: u32) -> f32 {
-    -(collisions as f32)
+/// r_avoid = −(bodies within margin plus clearance this step), the paper's −(collisions) at
+/// clearance 0.
+pub fn avoidance(within_clearance: u32) -> f32 {
+    -(within_clearance as f32)
 }
 
 /// An agent's own move along the team's way, (c^t − c^{t−1})·u, m: `now` and `before` its body

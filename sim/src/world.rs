@@ -115,10 +115,12 @@ impl WorldParams {
     }
 
     /// Cell side of the obstacle grid: one lidar range (a scan then visits at most 3 × 3
-    /// cells), and at least a body plus the largest obstacle and its margin.
+    /// cells), and at least a body plus the largest obstacle, its margin and its clearance.
     fn grid_cell(&self, max_radius: f32) -> f32 {
-        let collision_reach =
-            self.bounding_radius + max_radius + self.config.reward.margins.agent_obstacle;
+        let collision_reach = self.bounding_radius
+            + max_radius
+            + self.config.reward.margins.agent_obstacle
+            + self.config.reward.clearance.agent_obstacle;
         self.lidar.range().max(collision_reach)
     }
 
@@ -176,6 +178,8 @@ pub struct World {
     obstacle_scratch: Vec<Circle>,
     rewards: Vec<RewardParts>,
     collisions: Vec<u32>,
+    /// Bodies within margin plus `reward.clearance` this step, the collisions among them.
+    within_clearance: Vec<u32>,
     last_actions: Vec<u32>,
     commands: Vec<[f32; 2]>,
     lidar_nearest: Vec<Option<NearestReturn>>,
@@ -213,6 +217,7 @@ impl World {
             obstacle_scratch: Vec::new(),
             rewards: vec![RewardParts::default(); n],
             collisions: vec![0; n],
+            within_clearance: vec![0; n],
             last_actions: vec![0; n],
             commands: vec![[0.0; 2]; n],
             lidar_nearest: vec![None; n],
@@ -349,6 +354,7 @@ impl World {
         self.last_actions.fill(0);
         self.rewards.fill(RewardParts::default());
         self.collisions.fill(0);
+        self.within_clearance.fill(0);
         self.lidar_nearest.fill(None);
     }
 
@@ -505,7 +511,7 @@ impl World {
             let d = self.navigation_distance(i, shared_navigation);
             let navi = reward::progress(self.navigation_distance_before[i], d);
             self.navigation_distance_before[i] = d;
-            let avoid = reward::avoidance(self.collisions[i]);
+            let avoid = reward::avoidance(self.within_clearance[i]);
             let total = match (self.leader.as_mut(), follow) {
                 (Some(leader), Some((at, team_scale))) => {
                     let target = leader.target(i, at);
@@ -596,58 +602,69 @@ impl World {
         self.vehicles[agent].v = 0.0;
         self.vehicles[agent].steer = 0.0;
         self.collisions[agent] = 0;
+        self.within_clearance[agent] = 0;
         self.lidar_nearest[agent] = None;
         self.ideal_changed = true;
         self.reset_navigation_distances();
     }
 
+    /// Counts, for every active agent, the bodies within its collision margins (`collisions`)
+    /// and those within margin plus clearance (`within_clearance`, what r_avoid pays for; the
+    /// collisions are among them).
     fn count_collisions(&mut self) {
         let p = &*self.params;
         let margins = &p.config.reward.margins;
+        let clearance = &p.config.reward.clearance;
+        let obstacle_reach = margins.agent_obstacle + clearance.agent_obstacle;
+        let agent_reach = margins.agent_agent + clearance.agent_agent;
         let n = self.vehicles.len();
         self.collisions.fill(0);
+        self.within_clearance.fill(0);
         for i in 0..n {
             if !self.active[i] {
                 continue;
             }
             let pose_i = self.body_pose(i);
-            let reach = p.bounding_radius + margins.agent_obstacle;
-            let mut hits = 0;
-            self.obstacles.for_each_near(self.centres[i], reach, |c| {
-                let ball = Ball::new(c.radius);
-                if gap(
-                    &pose_i,
-                    &p.body,
-                    &Pose::translation(c.centre[0], c.centre[1]),
-                    &ball,
-                ) <= margins.agent_obstacle
-                {
-                    hits += 1;
-                }
-            });
+            let (mut hits, mut near) = (0, 0);
+            self.obstacles.for_each_near(
+                self.centres[i],
+                p.bounding_radius + obstacle_reach,
+                |c| {
+                    let g = gap(
+                        &pose_i,
+                        &p.body,
+                        &Pose::translation(c.centre[0], c.centre[1]),
+                        &Ball::new(c.radius),
+                    );
+                    hits += (g <= margins.agent_obstacle) as u32;
+                    near += (g <= obstacle_reach) as u32;
+                },
+            );
             self.collisions[i] += hits;
+            self.within_clearance[i] += near;
             for j in i + 1..n {
                 if !self.active[j] {
                     continue;
                 }
                 let (a, b) = (self.centres[i], self.centres[j]);
-                if length(a[0] - b[0], a[1] - b[1]) > 2.0 * p.bounding_radius + margins.agent_agent
-                {
+                if length(a[0] - b[0], a[1] - b[1]) > 2.0 * p.bounding_radius + agent_reach {
                     continue;
                 }
-                if gap(&pose_i, &p.body, &self.body_pose(j), &p.body) <= margins.agent_agent {
-                    self.collisions[i] += 1;
-                    self.collisions[j] += 1;
-                }
+                let g = gap(&pose_i, &p.body, &self.body_pose(j), &p.body);
+                let hit = (g <= margins.agent_agent) as u32;
+                let near = (g <= agent_reach) as u32;
+                self.collisions[i] += hit;
+                self.collisions[j] += hit;
+                self.within_clearance[i] += near;
+                self.within_clearance[j] += near;
             }
         }
         // A crashed, frozen vehicle paid for its crash on the step it happened; it stays where it
         // stopped (an obstacle to the others, who still pay for hitting it) without paying again
         // on every later step it keeps touching.
-        for (count, &frozen) in self.collisions.iter_mut().zip(&self.frozen) {
-            if frozen {
-                *count = 0;
-            }
+        for i in (0..n).filter(|&i| self.frozen[i]) {
+            self.collisions[i] = 0;
+            self.within_clearance[i] = 0;
         }
     }
 
@@ -883,6 +900,12 @@ impl World {
     /// Agent i's collisions in the last step.
     pub fn collisions(&self, i: usize) -> u32 {
         self.collisions[i]
+    }
+
+    /// The bodies within agent i's margins plus `reward.clearance` in the last step, its
+    /// collisions among them: what its r_avoid paid for.
+    pub fn within_clearance(&self, i: usize) -> u32 {
+        self.within_clearance[i]
     }
 
     /// Agent i's last action.

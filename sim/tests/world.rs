@@ -357,6 +357,50 @@ fn rewards_follow_equations_three_to_five() {
 }
 
 #[test]
+fn the_clearance_pays_for_passing_close_and_the_collisions_count_contact() {
+    // 0.2 m boxes standing still beside obstacles of radius 0.2 at gaps of 0.05 m (inside the
+    // default 0.1 m clearance), 0.15 m (outside it) and −0.05 m (overlapping); one alone.
+    let gaps = [0.05, 0.15, -0.05];
+    let place = |world: &mut World| {
+        let v = at_rest;
+        let obstacles: Vec<Circle> = gaps
+            .iter()
+            .enumerate()
+            .map(|(i, gap)| Circle {
+                centre: [0.1 + 0.2 + gap, 3.0 * i as f32],
+                radius: 0.2,
+            })
+            .collect();
+        world
+            .place(
+                &[v(0.0, 0.0), v(0.0, 3.0), v(0.0, 6.0), v(0.0, -3.0)],
+                &obstacles,
+                [40.0, 0.0],
+            )
+            .unwrap();
+        world.step(&[0; 4], 0).unwrap();
+    };
+    let config = SimConfig::default();
+    assert_eq!(config.reward.clearance.agent_obstacle, 0.1);
+    let mut world = World::new(params(config), 0, 1).unwrap();
+    place(&mut world);
+    let avoid: Vec<f32> = (0..4).map(|i| world.reward(i).avoid).collect();
+    let collisions: Vec<u32> = (0..4).map(|i| world.collisions(i)).collect();
+    let within: Vec<u32> = (0..4).map(|i| world.within_clearance(i)).collect();
+    assert_eq!(avoid, [-1.0, 0.0, -1.0, 0.0]);
+    assert_eq!(collisions, [0, 0, 1, 0]);
+    assert_eq!(within, [1, 0, 1, 0]);
+
+    // Without the clearance r_avoid pays for the collision alone, the paper's eq. 5.
+    let mut config = SimConfig::default();
+    config.reward.clearance = sim::config::Clearances::none();
+    let mut world = World::new(params(config), 0, 1).unwrap();
+    place(&mut world);
+    let avoid: Vec<f32> = (0..4).map(|i| world.reward(i).avoid).collect();
+    assert_eq!(avoid, [0.0, 0.0, -1.0, 0.0]);
+}
+
+#[test]
 fn agents_learn_from_the_team_mean_unless_rewards_are_individual() {
     let v = at_rest;
     for shared in [true, false] {
@@ -1050,6 +1094,15 @@ mod config_errors {
     fn an_unknown_key_is_named() {
         let e = error_of("[lidar]\nrays = 60\nbeams = 12\n");
         assert!(e.contains("beams"), "{e}");
+    }
+
+    #[test]
+    fn a_negative_clearance_is_named_with_its_value() {
+        let e = error_of("[reward.clearance]\nagent_obstacle = -0.1\n");
+        assert!(
+            e.contains("reward.clearance.agent_obstacle") && e.contains("-0.1"),
+            "{e}"
+        );
     }
 
     #[test]

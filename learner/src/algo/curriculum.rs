@@ -10,8 +10,9 @@
 //!   M₁ the mean of the last `window` iterations' returns and M₀ the mean of the `window` before
 //!   them, |M₁ − M₀| / max(|M₀|, 1) < `epsilon` — a return still rising *or falling* has not —
 //!   and (d) the policy performs at this level: over the last `window` iterations the mean
-//!   collision-free rate is at least `min_collision_free_rate` and the mean second-half E/G at
-//!   most `max_formation_error`. Without (d) a flat return counts as mastery even when the team
+//!   share of episodes that kept their clearance (no body within `sim`'s `reward.margins` plus
+//!   `reward.clearance`: the collision-free rate where the clearance is 0) is at least
+//!   `min_collision_free_rate` and the mean second-half E/G at most `max_formation_error`. Without (d) a flat return counts as mastery even when the team
 //!   collides or never forms, and the levels rise at about the minimum steps per level.
 //! - **Fixed**: a schedule `level:steps,...`, for scripted sweeps; the last level stays.
 
@@ -39,8 +40,9 @@ pub struct EscalationRule {
     pub min_steps_per_level: u64,
     /// The level training stops escalating at. (default 4.)
     pub max_level: usize,
-    /// Mean collision-free rate over the last window's episodes at a level before it may be
-    /// left. (default 0.9: the project's level-3 bar.)
+    /// Mean share of the last window's episodes at a level that kept their clearance before it
+    /// may be left: the episodes the reward's r_avoid paid nothing in, so at `reward.clearance`
+    /// 0 the collision-free rate. (default 0.9: the project's level-3 bar.)
     pub min_collision_free_rate: f64,
     /// Mean second-half E/G over the last window's episodes at a level before it may be left.
     /// (default 0.05: the project's level-3 bar, and the E/G under which a formation counts as
@@ -191,7 +193,8 @@ pub fn parse_steps(text: &str) -> Result<u64, ConfigError> {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LevelFigures {
     pub episode_return: f64,
-    pub collision_free_rate: f64,
+    /// Share of the episodes with no body within margin plus clearance.
+    pub clearance_kept_rate: f64,
     /// Second-half E/G.
     pub formation_error: f64,
 }
@@ -288,7 +291,7 @@ impl Curriculum {
                         let older = mean(0, |f| f.episode_return);
                         let newer = mean(rule.window, |f| f.episode_return);
                         let converged = (newer - older).abs() / older.abs().max(1.0) < rule.epsilon;
-                        let performs = mean(rule.window, |f| f.collision_free_rate)
+                        let performs = mean(rule.window, |f| f.clearance_kept_rate)
                             >= rule.min_collision_free_rate
                             && mean(rule.window, |f| f.formation_error) <= rule.max_formation_error;
                         converged && performs
@@ -399,12 +402,12 @@ mod tests {
 
     fn figures(
         episode_return: f64,
-        collision_free_rate: f64,
+        clearance_kept_rate: f64,
         formation_error: f64,
     ) -> LevelFigures {
         LevelFigures {
             episode_return,
-            collision_free_rate,
+            clearance_kept_rate,
             formation_error,
         }
     }
@@ -474,7 +477,7 @@ mod tests {
     }
 
     #[test]
-    fn a_flat_return_waits_for_the_team_to_be_collision_free_and_in_formation() {
+    fn a_flat_return_waits_for_the_team_to_keep_its_clearance_and_formation() {
         let mut sut = Curriculum::new(CurriculumPlan::Adaptive(rule(2)), 0);
         let mut k = 0u64;
         let mut feed = |sut: &mut Curriculum, f: LevelFigures, n: usize| {

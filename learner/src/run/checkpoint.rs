@@ -29,7 +29,7 @@ use crate::algo::popart::{NormalizerState, ValueNormalization};
 use crate::run::config::RunConfig;
 use crate::run::transport::ActorCounts;
 
-/// Version of the checkpoint format. Formats 2 to 4 changed no layout, only the run
+/// Version of the checkpoint format. Formats 2 to 5 changed no layout, only the run
 /// configuration: format 1 was written while the reward's defaults were the paper's and MAPPO's
 /// the reference's, and by versions that left out keys added since, so its configuration is
 /// read with those defaults where it is silent ([`read_format_1_config`]); formats 1 and 2 name
@@ -37,8 +37,10 @@ use crate::run::transport::ActorCounts;
 /// `vehicle.v_max`, `reward.cruise_fraction` ([`with_cruise_as_fraction`]); formats 1 to 3 were
 /// written while observations had no team's destination block by default, so a configuration
 /// of theirs that does not name `observation.team_destination` is read without it
-/// ([`without_unnamed_team_destination`]).
-pub const FORMAT: u32 = 4;
+/// ([`without_unnamed_team_destination`]); formats 1 to 4 were written while r_avoid paid for
+/// collisions only, so one that does not name `reward.clearance.agent_obstacle` is read with a
+/// clearance of 0 ([`without_unnamed_clearance`]).
+pub const FORMAT: u32 = 5;
 /// The checkpoint's file name in a run directory.
 pub const FILE_NAME: &str = "checkpoint.safetensors";
 const METADATA_KEY: &str = "relform";
@@ -253,27 +255,56 @@ fn with_cruise_as_fraction(config_toml: &str) -> anyhow::Result<String> {
 }
 
 /// A format-1 to -3 configuration as it was trained: without the team's destination block,
-/// the default since format 4, unless it names `observation.team_destination`. Rewritten as
-/// text before the configuration is read and validated (a leader-follower run must not be
-/// read with the block it refuses), as [`with_cruise_as_fraction`] is.
+/// the default since format 4, unless it names `observation.team_destination` (a
+/// leader-follower run must not be read with the block it refuses).
 fn without_unnamed_team_destination(config_toml: &str) -> anyhow::Result<String> {
-    const TABLE: &str = "[sim.observation]";
-    const OFF: &str = "team_destination = false";
+    with_unnamed_key_as(
+        config_toml,
+        &["sim", "observation"],
+        "team_destination",
+        "false",
+    )
+}
+
+/// A format-1 to -4 configuration as it was trained: r_avoid paying for collisions only, without
+/// the 0.1 m obstacle clearance that is the default since format 5, unless it names
+/// `reward.clearance.agent_obstacle`.
+fn without_unnamed_clearance(config_toml: &str) -> anyhow::Result<String> {
+    with_unnamed_key_as(
+        config_toml,
+        &["sim", "reward", "clearance"],
+        "agent_obstacle",
+        "0.0",
+    )
+}
+
+/// `config_toml` with `key = value` in its table `table` unless the table names `key`: a
+/// key added since the file was written, read as the file's run had it rather than at today's
+/// default. Rewritten as text before the configuration is read and validated, as
+/// [`with_cruise_as_fraction`] is; the table is appended where the file has none.
+fn with_unnamed_key_as(
+    config_toml: &str,
+    table: &[&str],
+    key: &str,
+    value: &str,
+) -> anyhow::Result<String> {
+    let header = format!("[{}]", table.join("."));
+    let line = format!("{key} = {value}");
     let named: Named = toml::from_str(config_toml)?;
-    let observation = named.table(&["sim", "observation"]);
-    if observation.is_some_and(|keys| keys.contains_key("team_destination")) {
+    let keys = named.table(table);
+    if keys.is_some_and(|keys| keys.contains_key(key)) {
         return Ok(config_toml.to_string());
     }
-    if observation.is_none() {
-        return Ok(format!("{config_toml}\n{TABLE}\n{OFF}\n"));
+    if keys.is_none() {
+        return Ok(format!("{config_toml}\n{header}\n{line}\n"));
     }
     Ok(config_toml
         .lines()
-        .map(|line| {
-            if line.trim() == TABLE {
-                format!("{line}\n{OFF}\n")
+        .map(|text| {
+            if text.trim() == header {
+                format!("{text}\n{line}\n")
             } else {
-                format!("{line}\n")
+                format!("{text}\n")
             }
         })
         .collect())
@@ -367,24 +398,26 @@ impl Checkpoint {
             })?;
         let state: TrainerState = serde_json::from_str(json).with_context(what)?;
         let origin = format!("{} (its configuration)", what());
+        if !(1..=FORMAT).contains(&state.format) {
+            bail!(
+                "{}: format {}, this relform reads formats 1 to {FORMAT}",
+                what(),
+                state.format
+            );
+        }
+        let mut config_toml = state.config_toml.clone();
+        if state.format <= 4 {
+            config_toml = without_unnamed_clearance(&config_toml)?;
+        }
+        if state.format <= 3 {
+            config_toml = without_unnamed_team_destination(&config_toml)?;
+        }
+        if state.format <= 2 {
+            config_toml = with_cruise_as_fraction(&config_toml)?;
+        }
         let config = match state.format {
-            1 => read_format_1_config(
-                &with_cruise_as_fraction(&without_unnamed_team_destination(&state.config_toml)?)?,
-                &origin,
-            )?,
-            2 => RunConfig::from_toml(
-                &with_cruise_as_fraction(&without_unnamed_team_destination(&state.config_toml)?)?,
-                &origin,
-            )?,
-            3 => RunConfig::from_toml(
-                &without_unnamed_team_destination(&state.config_toml)?,
-                &origin,
-            )?,
-            FORMAT => RunConfig::from_toml(&state.config_toml, &origin)?,
-            other => bail!(
-                "{}: format {other}, this relform reads formats 1 to {FORMAT}",
-                what()
-            ),
+            1 => read_format_1_config(&config_toml, &origin)?,
+            _ => RunConfig::from_toml(&config_toml, &origin)?,
         };
         let mut tensors = HashMap::new();
         for (name, view) in file.tensors() {
@@ -980,6 +1013,49 @@ mod tests {
             assert_eq!(
                 loaded.sim.observation.team_destination, expected,
                 "format {format}, [sim.observation] {observation:?}"
+            );
+            std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+        }
+    }
+
+    #[test]
+    fn formats_1_to_4_read_without_the_obstacle_clearance_unless_they_name_it() {
+        let saved = mappo(&sim::SimConfig::default(), 1);
+        let written = |clearance: Option<toml::Table>| {
+            let mut config: toml::Table =
+                toml::from_str(&run_config(sim::SimConfig::default()).to_toml().unwrap()).unwrap();
+            let reward = config["sim"]["reward"].as_table_mut().unwrap();
+            match clearance {
+                Some(table) => reward.insert("clearance".into(), table.into()),
+                None => reward.remove("clearance"),
+            };
+            toml::to_string(&config).unwrap()
+        };
+        let agents_only = toml::toml! { agent_agent = 0.05 };
+        let naming_it = toml::toml! { agent_obstacle = 0.2 };
+        let default = sim::config::Clearances::default().agent_obstacle;
+        for (format, clearance, expected) in [
+            (1, None, 0.0),
+            (3, None, 0.0),
+            (4, None, 0.0),
+            (4, Some(agents_only.clone()), 0.0),
+            (4, Some(naming_it.clone()), 0.2),
+            (FORMAT, None, default),
+            (FORMAT, Some(agents_only), default),
+            (FORMAT, Some(naming_it), 0.2),
+        ] {
+            let path = saved_as(
+                &saved,
+                format,
+                written(clearance.clone()),
+                &format!("clearance{format}"),
+            );
+            let loaded = Checkpoint::load(&path)
+                .unwrap_or_else(|e| panic!("format {format}, {clearance:?}: {e:#}"))
+                .config;
+            assert_eq!(
+                loaded.sim.reward.clearance.agent_obstacle, expected,
+                "format {format}, [sim.reward.clearance] {clearance:?}"
             );
             std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
         }

@@ -25,6 +25,9 @@ pub struct EpisodeMetrics {
     pub formation_error_final: Option<f64>,
     pub collisions_per_episode: Option<f64>,
     pub collision_free_rate: Option<f64>,
+    /// Share of episodes whose r_avoid paid for nothing: no collision, and no body within
+    /// `reward.clearance` either (the collision-free rate where the clearance is 0).
+    pub clearance_kept_rate: Option<f64>,
     pub arrival_rate: Option<f64>,
     pub progress_mps: Option<f64>,
     pub episode_length: Option<f64>,
@@ -47,6 +50,9 @@ impl EpisodeMetrics {
             formation_error_final: mean(&|r| r.final_formation_error_normalized),
             collisions_per_episode: mean(&|r| r.collisions as f64),
             collision_free_rate: mean(&|r| (r.collisions == 0) as u8 as f64),
+            // r_avoid is −(bodies within the clearance) ≤ 0 every step, so its sum is 0
+            // exactly when no step paid.
+            clearance_kept_rate: mean(&|r| (r.return_avoid == 0.0) as u8 as f64),
             arrival_rate: mean(&|r| r.arrived as f64),
             progress_mps: mean(&|r| r.mean_progress_mps),
             episode_length: mean(&|r| r.length as f64),

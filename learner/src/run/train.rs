@@ -358,7 +358,7 @@ impl Trainer {
                 let at_level = EpisodeMetrics::of(&at_level);
                 let figures = at_level.episode_return.map(|episode_return| LevelFigures {
                     episode_return,
-                    collision_free_rate: at_level.collision_free_rate.unwrap_or(0.0),
+                    clearance_kept_rate: at_level.clearance_kept_rate.unwrap_or(0.0),
                     formation_error: at_level
                         .formation_error_second_half
                         .unwrap_or(f64::INFINITY),
