@@ -193,7 +193,9 @@ pub fn parse_steps(text: &str) -> Result<u64, ConfigError> {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LevelFigures {
     pub episode_return: f64,
-    /// Share of the episodes with no body within margin plus clearance.
+    /// Share of the episodes with no body within margin plus clearance. Checkpoints of formats
+    /// up to 4, trained and read without a clearance, call it the collision-free rate.
+    #[serde(alias = "collision_free_rate")]
     pub clearance_kept_rate: f64,
     /// Second-half E/G.
     pub formation_error: f64,
@@ -474,6 +476,13 @@ mod tests {
                 "iteration {k}"
             );
         }
+    }
+
+    #[test]
+    fn figures_saved_before_the_clearance_read_their_collision_free_rate_as_kept() {
+        let saved = r#"{"episode_return":-3.0,"collision_free_rate":0.75,"formation_error":0.01}"#;
+        let read: LevelFigures = serde_json::from_str(saved).unwrap();
+        assert_eq!(read, figures(-3.0, 0.75, 0.01));
     }
 
     #[test]
