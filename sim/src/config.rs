@@ -516,11 +516,13 @@ impl Default for RewardConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Clearances {
-    /// Agent–agent clearance. (default: 0; agents met only by grazing obstacles.)
+    /// Agent–agent clearance. (default: 0: no collision traced in the main job was between
+    /// agents.)
     pub agent_agent: f32,
     /// Agent–obstacle clearance. (default: 0.1 m, ours: trained at contact, the main job's
-    /// team passed obstacles by grazing them with a front corner, 87.5–91.5 % of level-4
-    /// episodes collision-free; docs/experiments/clearance.md. The paper's: 0.)
+    /// team grazed obstacles with a front corner as it passed them and was 87.5–91.5 %
+    /// collision-free at level 4, with the clearance 95–97 %, five training seeds each;
+    /// docs/experiments/clearance.md. The paper's: 0.)
     pub agent_obstacle: f32,
 }
 

@@ -12,8 +12,9 @@
 //!   and (d) the policy performs at this level: over the last `window` iterations the mean
 //!   share of episodes that kept their clearance (no body within `sim`'s `reward.margins` plus
 //!   `reward.clearance`: the collision-free rate where the clearance is 0) is at least
-//!   `min_collision_free_rate` and the mean second-half E/G at most `max_formation_error`. Without (d) a flat return counts as mastery even when the team
-//!   collides or never forms, and the levels rise at about the minimum steps per level.
+//!   `min_collision_free_rate` and the mean second-half E/G at most `max_formation_error`.
+//!   Without (d) a flat return counts as mastery even when the team collides or never forms,
+//!   and the levels rise at about the minimum steps per level.
 //! - **Fixed**: a schedule `level:steps,...`, for scripted sweeps; the last level stays.
 
 use serde::{Deserialize, Serialize};
