@@ -16,7 +16,7 @@ cd "$(dirname "$0")/.."
 
 seeds="${SEEDS:-0 1 2 3 4}"
 agents="${AGENTS:-4}"
-all_variants="recipe no-team-destination alpha-5 no-cruise linear-penalty team-formation-credit team-navigation-credit one-minibatch constant-lr"
+all_variants="recipe no-team-destination alpha-5 no-cruise linear-penalty team-formation-credit team-navigation-credit one-minibatch constant-lr reference-lr"
 variants="${VARIANTS:-$all_variants}"
 out="${1:-runs/ablation}"
 mkdir -p "$out"
@@ -37,6 +37,7 @@ change() {
     team-navigation-credit) echo 'sim [reward] navigation_credit = "team"' ;;
     one-minibatch) echo "train [mappo] minibatches = 1" ;;
     constant-lr) echo "train [mappo] linear_lr_decay = false" ;;
+    reference-lr) echo "train [mappo.adam] lr = 7e-4" ;;
     *) echo "unknown variant '$1'; known: $all_variants" >&2; exit 2 ;;
   esac
 }

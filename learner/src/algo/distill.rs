@@ -63,7 +63,9 @@ pub struct DistillConfig {
     /// smallest teacher's team size. (default 0.004: about two departures per 500-step
     /// episode of five agents.)
     pub disconnect_rate: f32,
-    /// The student's Adam. (default: MAPPO's.)
+    /// The student's Adam. (default: the MAPPO reference's, lr 7e-4, which every student in
+    /// docs/RESULTS.md was distilled with; a `[distill.adam]` table's unnamed keys take
+    /// [`AdamConfig`]'s defaults, lr 1e-3.)
     pub adam: AdamConfig,
     /// Global gradient-norm clip of the student. (default: MAPPO's, 10.)
     pub max_grad_norm: f64,
@@ -82,7 +84,7 @@ impl Default for DistillConfig {
             convergence_tolerance: 0.01,
             student_sampled: false,
             disconnect_rate: 0.004,
-            adam: mappo.adam,
+            adam: AdamConfig::reference(),
             max_grad_norm: mappo.max_grad_norm,
             data_chunk_length: mappo.data_chunk_length,
         }

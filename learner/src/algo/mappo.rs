@@ -63,7 +63,8 @@ pub struct MappoConfig {
     pub max_grad_norm: f64,
     /// Steps of a recurrent training sequence L. (default 10: reference.)
     pub data_chunk_length: usize,
-    /// Adam of both networks. (default lr 7e-4: reference; β1 0.9, β2 0.98, ε 1e-3: paper.)
+    /// Adam of both networks. (default lr 1e-3, ours; the reference's: 7e-4; β1 0.9, β2 0.98,
+    /// ε 1e-3: paper.)
     pub adam: AdamConfig,
     /// Value normalization. (default PopArt: paper.)
     pub value_normalization: ValueNormalization,
@@ -102,7 +103,7 @@ impl MappoConfig {
             minibatches: 1,
             max_grad_norm: 10.0,
             data_chunk_length: 10,
-            adam: AdamConfig::default(),
+            adam: AdamConfig::reference(),
             value_normalization: ValueNormalization::PopArt,
             normalizer_beta: 0.99999,
             per_agent_policies: false,
@@ -112,12 +113,13 @@ impl MappoConfig {
     }
 }
 
-/// relform's updates: the reference's, in four minibatches, with the learning rates falling to
-/// 0 over the run.
+/// relform's updates: the reference's, in four minibatches, with the learning rates starting at
+/// 1e-3 and falling to 0 over the run.
 impl Default for MappoConfig {
     fn default() -> Self {
         MappoConfig {
             minibatches: 4,
+            adam: AdamConfig::default(),
             linear_lr_decay: true,
             ..MappoConfig::reference()
         }

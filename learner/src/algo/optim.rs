@@ -10,11 +10,12 @@
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 
-/// Adam's settings; every key optional in a file.
+/// Adam's settings; every key optional in a file, an unnamed one taking the default below.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AdamConfig {
-    /// Learning rate. (default 7e-4: the MAPPO reference.)
+    /// Learning rate. (default 1e-3, ours: tighter formations for 3, 4 and 5 agents and
+    /// through the curriculum, docs/experiments/learning-rate.md; the MAPPO reference's: 7e-4.)
     pub lr: f64,
     /// (default 0.9: the paper.)
     pub beta1: f64,
@@ -24,13 +25,24 @@ pub struct AdamConfig {
     pub eps: f64,
 }
 
-impl Default for AdamConfig {
-    fn default() -> Self {
+impl AdamConfig {
+    /// The MAPPO reference's learning rate with the paper's β1, β2 and ε: what the paper
+    /// trained with, and what the shipped distillations ran with.
+    pub fn reference() -> Self {
         AdamConfig {
             lr: 7e-4,
             beta1: 0.9,
             beta2: 0.98,
             eps: 1e-3,
+        }
+    }
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig {
+            lr: 1e-3,
+            ..AdamConfig::reference()
         }
     }
 }

@@ -370,9 +370,16 @@ mod tests {
 
     #[test]
     fn an_adam_table_may_give_only_the_learning_rate() {
-        let file: TrainFile = toml::from_str("[mappo.adam]\nlr = 1e-3\n").unwrap();
-        assert_eq!(file.mappo.adam.lr, 1e-3);
+        let file: TrainFile = toml::from_str("[mappo.adam]\nlr = 5e-4\n").unwrap();
+        assert_eq!(file.mappo.adam.lr, 5e-4);
         assert_eq!(file.mappo.adam.beta1, AdamConfig::default().beta1);
+    }
+
+    #[test]
+    fn an_adam_table_without_the_learning_rate_keeps_the_defaults() {
+        let file: TrainFile = toml::from_str("[mappo.adam]\nbeta1 = 0.8\n").unwrap();
+        assert_eq!(file.mappo.adam.lr, MappoConfig::default().adam.lr);
+        assert_eq!(file.mappo.adam.lr, 1e-3);
     }
 
     #[test]
