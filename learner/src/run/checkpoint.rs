@@ -891,6 +891,7 @@ mod tests {
             .as_table_mut()
             .unwrap()
             .remove("minibatches");
+        config["mappo"].as_table_mut().unwrap().remove("adam");
         assert!(reward.len() > 2, "the full table has more keys: {reward:?}");
         let sparse = toml::to_string(&config).unwrap();
 
