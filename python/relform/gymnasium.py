@@ -5,9 +5,10 @@ agent slot ``k % N`` of environment ``k // N``, so ``num_envs = E · N``. Observ
 (E·N, obs_width) float32, actions (E·N,) action indices, rewards (E·N,) each agent's learning
 reward. An environment's episode ends for all of its agents at once, and its next episode begins
 in the same step (Gymnasium's ``AutoresetMode.SAME_STEP``): the final observations are in
-``infos["final_obs"]`` where ``infos["_final_obs"]`` is set. A slot whose agent is absent
-(disconnected, frozen) is flagged ``infos["active"] == False``; its rewards are 0 and its
-actions are ignored.
+``infos["final_obs"]`` where ``infos["_final_obs"]`` is set. A slot whose agent does not act
+is flagged ``infos["active"] == False`` and its actions are ignored: one whose agent left
+(disconnected) is paid 0, a car frozen where it crashed is still paid its slot's share of the
+formation, to the episode's end.
 """
 
 from __future__ import annotations

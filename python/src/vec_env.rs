@@ -18,7 +18,7 @@ use numpy::{
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use sim::vec_env::Done;
+use sim::vec_env::{Done, Presence};
 use sim::{StepBuffers, WorldParams};
 
 use crate::scenario::{resolve, sim_error, to_dict};
@@ -151,7 +151,7 @@ impl VecEnv {
         }
         writable!(active = out.active.bind(py), "active");
         for (a, &byte) in active.iter_mut().zip(&out.active_bytes) {
-            *a = byte != 0;
+            *a = byte == Presence::Acts as u8;
         }
         writable!(terminated = out.terminated.bind(py), "terminated");
         writable!(truncated = out.truncated.bind(py), "truncated");

@@ -16,7 +16,7 @@
 //! | `truncation_values` | f32 | T · rows                       | critic's value of the final observation of an episode truncated after step t (0 elsewhere) |
 //! | `rewards`       | f32     | T · rows                       | reward of step t |
 //! | `dones`         | u8      | T · E                          | after step t: 0 running, 1 terminated, 2 truncated |
-//! | `active`        | u8      | (T+1) · rows                   | 1 present, 0 absent (death mask) at o_t |
+//! | `active`        | u8      | (T+1) · rows                   | at o_t: 1 the agent acts, 2 present without acting (a car frozen where it crashed: its return goes on, no policy trains on it), 0 absent (death mask) |
 //! | `actor_hidden`  | f32     | rows · hidden                  | actor GRU state before step 0 |
 //! | `critic_hidden` | f32     | rows · hidden                  | critic GRU state before step 0 |
 //! | `teacher_probs` | f32     | T · rows · actions, or 0       | teacher's action probabilities (distillation) |
@@ -420,7 +420,7 @@ fn check_contents(view: &ChunkView<'_>) -> Result<()> {
         "an index below dims.actions",
     )?;
     check_section("dones", view.dones, |d| d <= 2, "0, 1 or 2")?;
-    check_section("active", view.active, |a| a <= 1, "0 or 1")?;
+    check_section("active", view.active, |a| a <= 2, "0, 1 or 2")?;
     for (index, e) in view.episodes.iter().enumerate() {
         let statistics = [
             e.return_total,

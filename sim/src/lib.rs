@@ -32,5 +32,5 @@ pub use controller::{Controller, run_episode};
 pub use error::{Error, Result};
 pub use observation::ObsLayout;
 pub use stats::EpisodeStats;
-pub use vec_env::{Done, StepBuffers, VecEnv};
+pub use vec_env::{Done, Presence, StepBuffers, VecEnv};
 pub use world::{World, WorldParams};

@@ -48,6 +48,7 @@ use crate::config::{NeighbourOrder, SensingConfig, SimConfig};
 use crate::kinematics::{VehicleState, length};
 use crate::leader::VirtualLeader;
 use crate::lidar::NearestReturn;
+use crate::vec_env::Presence;
 
 /// Floats per neighbour slot: range, cos, sin, present.
 pub const NEIGHBOUR_WIDTH: usize = 4;
@@ -258,10 +259,10 @@ impl ObservationWriter {
             let row = &mut obs[i * w..(i + 1) * w];
             if i >= n || !scene.active[i] {
                 row.fill(0.0);
-                active[i] = 0;
+                active[i] = Presence::Absent as u8;
                 continue;
             }
-            active[i] = 1;
+            active[i] = Presence::Acts as u8;
             let me = scene.centres[i];
             let (sin_t, cos_t) = scene.vehicles[i].theta.sin_cos();
             // (range, cos, sin) of a point in agent i's frame, with the configured sensing noise.
@@ -333,7 +334,7 @@ impl ObservationWriter {
         let sw = layout.shared_width();
         for i in 0..slots {
             let out = &mut shared[i * sw..(i + 1) * sw];
-            if active[i] == 0 {
+            if active[i] == Presence::Absent as u8 {
                 out.fill(0.0);
                 continue;
             }

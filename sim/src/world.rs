@@ -31,6 +31,7 @@ use crate::lidar::{Circle, Lidar, Nearest, NearestReturn, ObstacleGrid, Target};
 use crate::observation::{FeatureLengths, ObsLayout, ObservationWriter, Scene};
 use crate::reward::{self, Reward};
 use crate::stats::{EpisodeAccumulator, EpisodeStats};
+use crate::vec_env::Presence;
 
 /// What [`World::reward`] returns (defined in [`crate::reward`]).
 pub use crate::reward::RewardParts;
@@ -740,10 +741,10 @@ impl World {
     }
 
     /// Writes every slot's observation (N_max rows of `layout.width()`), shared observation
-    /// (N_max rows of `layout.shared_width()`) and active mask (N_max entries). The mask is 1
-    /// for an agent that acts: 0 for one that left, and for a car frozen where it crashed
-    /// (`vehicle.on_collision = "freeze"`), which stays in the world as an obstacle, seen by the
-    /// others, but whose actions do nothing — a learner trains on neither.
+    /// (N_max rows of `layout.shared_width()`) and active mask (N_max entries, each a
+    /// [`Presence`]): `Acts` for an agent that acts, `Absent` for one that left, `Frozen` for a
+    /// car frozen where it crashed (`vehicle.on_collision = "freeze"`), which stays in the world
+    /// as an obstacle, seen by the others, and keeps being paid, but whose actions do nothing.
     pub fn observe(&mut self, obs: &mut [f32], shared: &mut [f32], active: &mut [u8]) {
         for i in 0..self.vehicles.len() {
             if self.active[i] {
@@ -765,9 +766,9 @@ impl World {
         };
         p.observations
             .write(&scene, &mut self.rng, obs, shared, active);
-        for (acts, &frozen) in active.iter_mut().zip(&self.frozen) {
+        for (presence, &frozen) in active.iter_mut().zip(&self.frozen) {
             if frozen {
-                *acts = 0;
+                *presence = Presence::Frozen as u8;
             }
         }
     }

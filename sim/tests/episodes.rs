@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use sim::lidar::Circle;
-use sim::vec_env::Done;
+use sim::vec_env::{Done, Presence};
 use sim::world::World;
 use sim::{SimConfig, StepBuffers, VecEnv, WorldParams};
 
@@ -171,7 +171,7 @@ fn a_runs_episodes_do_not_depend_on_how_many_actors_share_its_envs() {
 }
 
 #[test]
-fn a_frozen_car_stays_in_the_world_but_leaves_the_active_mask() {
+fn a_frozen_car_stays_in_the_world_and_is_paid_but_does_not_act() {
     let mut config = SimConfig::default();
     config.vehicle.on_collision = sim::config::CollisionResponse::Freeze;
     let p = params(config);
@@ -202,6 +202,16 @@ fn a_frozen_car_stays_in_the_world_but_leaves_the_active_mask() {
         vec![0u8; 4],
     );
     world.observe(&mut obs, &mut shared, &mut active);
-    assert_eq!(active, [1, 0, 1, 1], "the frozen car is not trained on");
+    let (acts, frozen) = (Presence::Acts as u8, Presence::Frozen as u8);
+    assert_eq!(active, [acts, frozen, acts, acts], "its actions do nothing");
     assert_eq!(world.active_count(), 4, "it is still in the world");
+    // And still paid: its share of the formation, which its return runs on with.
+    world.step(&[1; 4], 0).unwrap();
+    let mut rewards = [0.0f32; 4];
+    world.learning_rewards(&mut rewards);
+    assert!(world.is_frozen(1));
+    assert!(
+        rewards[1] < 0.0,
+        "the wreck pays its slot's share: {rewards:?}"
+    );
 }

@@ -28,6 +28,7 @@ use std::collections::BTreeMap;
 
 use actors::policy::{ActorCritic, HIDDEN, log_softmax};
 use shm_schema::rollout_chunk::ChunkView;
+use sim::Presence;
 
 use crate::algo::error::ConfigError;
 use crate::algo::mappo::{MappoConfig, UpdateError, validate_optimizer};
@@ -275,18 +276,26 @@ impl Distiller {
             per_chunk,
             rows,
         };
+        // The samples the student learns from: those whose agent acts.
         let active: Vec<Vec<f32>> = chunks
             .iter()
-            .map(|k| k.active[..steps * rows].iter().map(|&a| a as f32).collect())
+            .map(|k| {
+                k.active[..steps * rows]
+                    .iter()
+                    .map(|&a| (a == Presence::Acts as u8) as u8 as f32)
+                    .collect()
+            })
             .collect();
         let slots = d.slots as usize;
-        let teams: Vec<Vec<f32>> = active
+        // The team each sample's teacher was for: the agents present in its environment.
+        let teams: Vec<Vec<f32>> = chunks
             .iter()
-            .map(|a| {
-                a.chunks_exact(slots)
+            .map(|k| {
+                k.active[..steps * rows]
+                    .chunks_exact(slots)
                     .flat_map(|env| {
-                        let present: f32 = env.iter().sum();
-                        std::iter::repeat_n(present, slots)
+                        let present = env.iter().filter(|&&a| a != Presence::Absent as u8).count();
+                        std::iter::repeat_n(present as f32, slots)
                     })
                     .collect()
             })

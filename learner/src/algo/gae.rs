@@ -9,7 +9,7 @@
 //! | the episode goes on and the agent is still present | V(o_{t+1}) | 1 |
 //! | the episode was **terminated** (the team arrived) | 0 | 0 |
 //! | the episode was **truncated** by the time limit | V(s_T), the critic's value of the final observation | 0 |
-//! | the agent left (disconnected, or a crashed car frozen in place): active at t, not at t + 1 | 0 | 0 |
+//! | the agent left (disconnected): present at t, absent at t + 1 | 0 | 0 |
 //!
 //! A truncated episode would have gone on: its continuation is worth V(s_T), which the actor
 //! computes before the environment resets (the chunk's `truncation_values`); treating it as an
@@ -17,6 +17,15 @@
 //! many episodes that end by the limit biases every advantage near it. An agent that leaves
 //! has nothing after its last step; bootstrapping it from the value of its zeroed slot would
 //! use a number no loss ever trained. The chunk's last value V(o_T) bootstraps its tail.
+//!
+//! A car frozen where it crashed ([`sim::Presence::Frozen`]) has not left: it stays in the world
+//! and is paid its slot's share of the formation every step to the episode's end, so its return
+//! runs on through its frozen steps, and the crash costs what the wreck costs the car. Were its
+//! return to end at the crash, the crash would cost β once and end every later penalty — worth
+//! more than driving on in a team that formed badly, an incentive that fed on itself and made a
+//! car team's training collapse (docs/experiments/cars.md).
+
+use sim::Presence;
 
 /// One chunk's inputs to [`advantages`]; rows are `env · slots + slot`.
 #[derive(Debug, Clone, Copy)]
@@ -30,7 +39,7 @@ pub struct ChunkReturns<'a> {
     pub truncation_values: &'a [f32],
     /// T·envs: 0 running, 1 terminated, 2 truncated after step t.
     pub dones: &'a [u8],
-    /// (T+1)·rows: 1 where the agent is present at o_t.
+    /// (T+1)·rows: the agent's [`sim::Presence`] at o_t.
     pub active: &'a [u8],
     pub slots: usize,
 }
@@ -64,7 +73,7 @@ pub fn advantages(
             let (next_value, continues) = match dones[t * envs + row / slots] {
                 1 => (0.0, 0.0),
                 2 => (truncation_values[i], 0.0),
-                _ if active[i + rows] == 0 => (0.0, 0.0),
+                _ if active[i + rows] == Presence::Absent as u8 => (0.0, 0.0),
                 _ => (values[i + rows], 1.0),
             };
             let delta = rewards[i] + gamma * next_value - values[i];
@@ -89,7 +98,7 @@ mod tests {
             (0.0, false)
         } else if done == 2 {
             (c.truncation_values[i] as f64, false)
-        } else if c.active[i + rows] == 0 {
+        } else if c.active[i + rows] == Presence::Absent as u8 {
             (0.0, false)
         } else {
             (c.values[i + rows] as f64, true)
@@ -134,7 +143,7 @@ mod tests {
             let v: Vec<f32> = (0..(steps + 1) * rows).map(|_| rng.random_range(-5.0..5.0)).collect();
             let tv: Vec<f32> = (0..steps * rows).map(|_| rng.random_range(-5.0..5.0)).collect();
             let d: Vec<u8> = (0..steps * envs).map(|_| [0, 0, 0, 1, 2][rng.random_range(0..5)]).collect();
-            let active: Vec<u8> = (0..(steps + 1) * rows).map(|_| (rng.random_range(0..6) > 0) as u8).collect();
+            let active: Vec<u8> = (0..(steps + 1) * rows).map(|_| [0, 1, 1, 1, 1, 2][rng.random_range(0..6)]).collect();
             let chunk = ChunkReturns {
                 rewards: &r,
                 values: &v,
@@ -203,6 +212,28 @@ mod tests {
         let agent = |slot: usize| -> Vec<f32> { (0..steps).map(|k| a[k * rows + slot]).collect() };
         assert_eq!(agent(0), [3.5, 5.0, 1.5, 1.0, 2.5, 3.0]);
         assert_eq!(agent(1), [3.5, 5.0, 1.5, 1.0, 1.0, 1.0]);
+        assert_eq!(brute_force(&chunk, 0.5, 1.0), a);
+    }
+
+    /// One car over four steps, λ = 1, γ = 0.5, every value 0 but the bootstrap V(o_4) = −2: it
+    /// crashes on step 1 (paid −10) and is frozen from o_2 on, paid −1 a step for the wreck's
+    /// share of the formation. Its return runs on to the bootstrap: A_3 = A_2 = −1 + ½·(−2) = −2,
+    /// A_1 = −10 + ½·(−2) = −11, A_0 = 1 + ½·(−11) = −4.5 — where a return ended at the crash
+    /// would give A_1 = −10 and A_0 = −4, the crash cheaper than the wreck it leaves.
+    #[test]
+    fn a_frozen_cars_return_runs_on_through_its_frozen_steps() {
+        let (f, acts) = (Presence::Frozen as u8, Presence::Acts as u8);
+        let chunk = ChunkReturns {
+            rewards: &[1.0, -10.0, -1.0, -1.0],
+            values: &[0.0, 0.0, 0.0, 0.0, -2.0],
+            truncation_values: &[0.0; 4],
+            dones: &[0; 4],
+            active: &[acts, acts, f, f, f],
+            slots: 1,
+        };
+        let (mut a, mut t) = (vec![0.0; 4], vec![0.0; 4]);
+        advantages(&chunk, 0.5, 1.0, &mut a, &mut t);
+        assert_eq!(a, [-4.5, -11.0, -2.0, -2.0]);
         assert_eq!(brute_force(&chunk, 0.5, 1.0), a);
     }
 }

@@ -13,9 +13,11 @@
 //! 4. **Epochs**: `epochs` passes over the batch, in `minibatches` random groups of sequences,
 //!    each minimizing
 //!    L = −E[min(ρ Â, clip(ρ, 1 ± ε) Â)] − c_H E[H(π)] + c_V E[max(ℓ(G̃ − V), ℓ(G̃ − V_clip))],
-//!    ρ = π(a|o) / π_old(a|o), Â advantages normalized over active agents, G̃ = (G − μ) / σ,
-//!    V_clip = Ṽ_old + clip(V − Ṽ_old, ±ε), ℓ the Huber loss of width δ. Every expectation is a
-//!    mean over the samples whose agent is active (death masks), and nothing else.
+//!    ρ = π(a|o) / π_old(a|o), Â advantages normalized over the acting samples, G̃ = (G − μ) / σ,
+//!    V_clip = Ṽ_old + clip(V − Ṽ_old, ±ε), ℓ the Huber loss of width δ. The policy's and the
+//!    entropy's expectations are means over the samples whose agent acts; the value loss's over
+//!    those whose agent is present — acting, or a car frozen where it crashed, whose return goes
+//!    on and whose values bootstrap it ([`sim::Presence`]) — and nothing else (death masks).
 //! 5. **Gradients**: actor and critic each have their gradient clipped to a global L2 norm
 //!    (PyTorch's `clip_grad_norm_`) and their own Adam, as in the reference. Their parameters
 //!    are disjoint, so L splits into the actor's terms and the critic's, each backpropagated on
@@ -30,6 +32,7 @@ use std::time::Instant;
 
 use actors::policy::{ActorCritic, log_softmax};
 use shm_schema::rollout_chunk::ChunkView;
+use sim::Presence;
 
 use crate::algo::error::ConfigError;
 use crate::algo::gae;
@@ -261,7 +264,7 @@ pub struct UpdateStats {
     pub entropy: f64,
     pub approx_kl: f64,
     pub clip_fraction: f64,
-    /// 1 − Var(G − V_old) / Var(G) over active samples, before the update.
+    /// 1 − Var(G − V_old) / Var(G) over present samples, before the update.
     pub explained_variance: f64,
     /// Pre-clip gradient norms.
     pub grad_norm_actor: f64,
@@ -450,23 +453,25 @@ impl Mappo {
             targets.push(g);
         }
         let masks: Vec<Vec<f32>> = chunks.iter().map(episode_masks).collect();
-        let active: Vec<&[u8]> = chunks.iter().map(|k| &k.active[..steps * rows]).collect();
+        let presence: Vec<&[u8]> = chunks.iter().map(|k| &k.active[..steps * rows]).collect();
+        let present = |p: u8| p != Presence::Absent as u8;
+        let acts = |p: u8| p == Presence::Acts as u8;
 
-        // Explained variance and the normalizer update, over active samples.
-        let mut active_targets = Vec::new();
-        let mut active_residuals = Vec::new();
+        // Explained variance and the normalizer update, over present samples.
+        let mut present_targets = Vec::new();
+        let mut present_residuals = Vec::new();
         for (k, chunk) in chunks.iter().enumerate() {
             for i in 0..steps * rows {
-                if active[k][i] != 0 {
-                    active_targets.push(targets[k][i]);
-                    active_residuals.push(targets[k][i] - chunk.values[i]);
+                if present(presence[k][i]) {
+                    present_targets.push(targets[k][i]);
+                    present_residuals.push(targets[k][i] - chunk.values[i]);
                 }
             }
         }
         // 0 when the targets do not vary (nothing to explain), so the metric stays a number.
-        let target_variance = variance(&active_targets);
+        let target_variance = variance(&present_targets);
         let explained_variance = if target_variance > 0.0 {
-            1.0 - variance(&active_residuals) / target_variance
+            1.0 - variance(&present_residuals) / target_variance
         } else {
             0.0
         };
@@ -479,20 +484,20 @@ impl Mappo {
             ))
             .into());
         }
-        self.normalizer.update(&active_targets, &heads)?;
+        self.normalizer.update(&present_targets, &heads)?;
 
-        // Advantages normalized over active samples only.
-        let active_adv: Vec<f32> = advantages
+        // Advantages normalized over acting samples only.
+        let acting_adv: Vec<f32> = advantages
             .iter()
-            .zip(&active)
+            .zip(&presence)
             .flat_map(|(a, m)| {
                 a.iter()
                     .zip(m.iter())
-                    .filter(|(_, m)| **m != 0)
+                    .filter(|(_, m)| acts(**m))
                     .map(|(a, _)| *a)
             })
             .collect();
-        let (adv_mean, adv_std) = (mean(&active_adv), variance(&active_adv).sqrt());
+        let (adv_mean, adv_std) = (mean(&acting_adv), variance(&acting_adv).sqrt());
         for a in advantages.iter_mut().flatten() {
             *a = ((*a as f64 - adv_mean) / (adv_std + 1e-5)) as f32;
         }
@@ -534,11 +539,13 @@ impl Mappo {
             .iter()
             .map(|k| k.actions.iter().map(|&a| a as f32).collect())
             .collect();
-        let active_f: Vec<Vec<f32>> = active
-            .iter()
-            .map(|m| m.iter().map(|&x| x as f32).collect())
-            .collect();
-        let active_f = owned(&active_f);
+        let mask = |keep: &dyn Fn(u8) -> bool| -> Vec<f32> {
+            let per_chunk: Vec<Vec<f32>> = presence
+                .iter()
+                .map(|m| m.iter().map(|&p| keep(p) as u8 as f32).collect())
+                .collect();
+            owned(&per_chunk)
+        };
         let batch = Batch {
             device: device.clone(),
             slots: d.slots as usize,
@@ -558,7 +565,8 @@ impl Mappo {
             targets: column(owned(&targets))?,
             advantages: column(owned(&advantages))?,
             masks: column(owned(&masks))?,
-            active: column(active_f)?,
+            acting: column(mask(&acts))?,
+            present: column(mask(&present))?,
             actor_h0: Tensor::from_vec(actor_h0, (sequences, hidden), &device)?,
             critic_h0: Tensor::from_vec(critic_h0, (sequences, hidden), &device)?,
         };
@@ -658,7 +666,11 @@ struct Batch {
     targets: Tensor,
     advantages: Tensor,
     masks: Tensor,
-    active: Tensor,
+    /// 1 where the sample's agent acts: what the policy's terms average over.
+    acting: Tensor,
+    /// 1 where the sample's agent is present (acting or frozen): what the value loss averages
+    /// over.
+    present: Tensor,
     actor_h0: Tensor,
     critic_h0: Tensor,
 }
@@ -674,8 +686,11 @@ struct Minibatch {
     targets: Tensor,
     advantages: Tensor,
     masks: Tensor,
-    active: Tensor,
-    active_count: f32,
+    acting: Tensor,
+    present: Tensor,
+    /// The samples each mask keeps (at least 1, so a mean over none is 0).
+    acting_count: f64,
+    present_count: f64,
     actor_h0: Tensor,
     critic_h0: Tensor,
 }
@@ -710,8 +725,10 @@ impl Batch {
             None => Ok(t.clone()),
             Some(index) => t.index_select(index, 0),
         };
-        let active = pick(&self.active, &rows)?;
-        let active_count = active.sum_all()?.to_scalar::<f32>()?.max(1.0);
+        let (acting, present) = (pick(&self.acting, &rows)?, pick(&self.present, &rows)?);
+        let count = |m: &Tensor| -> candle_core::Result<f64> {
+            Ok(m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)
+        };
         Ok(Minibatch {
             steps: self.steps,
             obs: pick(&self.obs, &rows)?,
@@ -722,8 +739,10 @@ impl Batch {
             targets: pick(targets, &rows)?,
             advantages: pick(&self.advantages, &rows)?,
             masks: pick(&self.masks, &rows)?,
-            active,
-            active_count,
+            acting_count: count(&acting)?,
+            present_count: count(&present)?,
+            acting,
+            present,
             actor_h0: pick(&self.actor_h0, &starts)?,
             critic_h0: pick(&self.critic_h0, &starts)?,
         })
@@ -763,9 +782,15 @@ impl Half {
         let mut timing = UpdateTiming::default();
         let mut pass = Pass::default();
         let started = Instant::now();
-        let (eps, active, n) = (c.clip as f64, &mb.active, mb.active_count as f64);
-        let masked_mean =
-            |x: &Tensor| -> candle_core::Result<Tensor> { (x * active)?.sum_all()? / n };
+        let eps = c.clip as f64;
+        // The mean of x over the samples a mask keeps.
+        let masked_mean = |x: &Tensor, (mask, n): (&Tensor, f64)| -> candle_core::Result<Tensor> {
+            (x * mask)?.sum_all()? / n
+        };
+        let (acting, present) = (
+            (&mb.acting, mb.acting_count),
+            (&mb.present, mb.present_count),
+        );
         let scalar = |t: &Tensor| t.to_scalar::<f32>().map(|x| x as f64);
         let loss = match self {
             Half::Actor => {
@@ -779,8 +804,8 @@ impl Half {
                 let ratio = log_ratio.exp()?;
                 let surrogate = (&ratio * &mb.advantages)?;
                 let clipped = (ratio.clamp(1.0 - eps, 1.0 + eps)? * &mb.advantages)?;
-                let policy_loss = masked_mean(&surrogate.minimum(&clipped)?)?.neg()?;
-                let entropy_mean = masked_mean(&entropy)?;
+                let policy_loss = masked_mean(&surrogate.minimum(&clipped)?, acting)?.neg()?;
+                let entropy_mean = masked_mean(&entropy, acting)?;
                 let (pl, ent) = (scalar(&policy_loss)?, scalar(&entropy_mean)?);
                 for (tensor, x) in [("policy loss", pl), ("entropy", ent)] {
                     if !x.is_finite() {
@@ -789,9 +814,9 @@ impl Half {
                 }
                 // Diagnostics: the k3 estimator of KL(π_old ‖ π) (Schulman 2020), the
                 // clipped share.
-                let approx_kl = scalar(&masked_mean(&((&ratio - 1.0)? - &log_ratio)?)?)?;
+                let approx_kl = scalar(&masked_mean(&((&ratio - 1.0)? - &log_ratio)?, acting)?)?;
                 let outside = ((&ratio - 1.0)?.abs()?.gt(eps)?.to_dtype(DType::F32))?;
-                let clip_fraction = scalar(&masked_mean(&outside)?)?;
+                let clip_fraction = scalar(&masked_mean(&outside, acting)?)?;
                 pass.policy_loss = pl;
                 pass.entropy = ent;
                 pass.approx_kl = approx_kl;
@@ -807,6 +832,7 @@ impl Half {
                 let value_loss = masked_mean(
                     &huber(&(&mb.targets - &values)?, delta)?
                         .maximum(&huber(&(&mb.targets - &values_clipped)?, delta)?)?,
+                    present,
                 )?;
                 let vl = scalar(&value_loss)?;
                 if !vl.is_finite() {
@@ -900,6 +926,16 @@ mod tests {
                 out.buffers.push(buffer);
             }
             out
+        }
+
+        /// Every sample's presence set to `presence`, as if every agent were it throughout.
+        fn set_presence(&mut self, presence: Presence) {
+            for (buffer, header) in self.buffers.iter_mut().zip(&self.headers) {
+                let skip = Self::skip(buffer);
+                let active = ChunkLayout::of(&header.dims).unwrap().active;
+                let all: &mut [u8] = bytemuck::cast_slice_mut(buffer);
+                all[skip + active.offset..skip + active.offset + active.len].fill(presence as u8);
+            }
         }
 
         fn skip(buffer: &[u64]) -> usize {
@@ -1012,6 +1048,27 @@ mod tests {
                 assert!((expected - s).abs() < 1e-5, "row {row}: {expected} vs {s}");
             }
         }
+    }
+
+    /// A car frozen where it crashed is present but does not act: the critic learns its values
+    /// (its return runs on), the policy learns nothing from its no-op actions.
+    #[test]
+    fn frozen_samples_train_the_critic_and_not_the_actor() {
+        let (mut mappo, mut collector) = setup(20, false);
+        let mut chunks = Chunks::collect(&mut collector, 1);
+        chunks.set_presence(Presence::Frozen);
+        let (actor, critic) = (flat_vars(&mappo.actor_vars), flat_vars(&mappo.critic_vars));
+        let stats = mappo
+            .update(&chunks.views(), &mut Pcg64Mcg::seed_from_u64(1), 1)
+            .unwrap();
+        assert_eq!(flat_vars(&mappo.actor_vars), actor, "the actor moved");
+        assert_ne!(
+            flat_vars(&mappo.critic_vars),
+            critic,
+            "the critic did not move"
+        );
+        assert_eq!((stats.policy_loss, stats.entropy), (0.0, 0.0));
+        assert!(stats.value_loss > 0.0);
     }
 
     #[test]
