@@ -18,7 +18,8 @@ use numpy::{
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use sim::vec_env::{Done, Presence};
+use sim::Presence;
+use sim::vec_env::Done;
 use sim::{StepBuffers, WorldParams};
 
 use crate::scenario::{resolve, sim_error, to_dict};

@@ -48,7 +48,20 @@ use crate::config::{NeighbourOrder, SensingConfig, SimConfig};
 use crate::kinematics::{VehicleState, length};
 use crate::leader::VirtualLeader;
 use crate::lidar::NearestReturn;
-use crate::vec_env::Presence;
+
+/// The `active` value of a slot at an observation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Presence {
+    /// No agent: the slot is empty, or its agent disconnected. Nothing follows for it.
+    Absent = 0,
+    /// The agent acts on this observation.
+    Acts = 1,
+    /// A car frozen where it crashed (`vehicle.on_collision = "freeze"`): it stays in the world,
+    /// an obstacle to the others, and is still paid (its slot's share of the formation), so its
+    /// return runs on to the episode's end; its actions do nothing, so no policy trains on them.
+    Frozen = 2,
+}
 
 /// Floats per neighbour slot: range, cos, sin, present.
 pub const NEIGHBOUR_WIDTH: usize = 4;

@@ -9,7 +9,7 @@
 //! | `obs`         | f32     | N_max · width                  | `ObsLayout::width()` floats |
 //! | `shared_obs`  | f32     | N_max · shared_width           | `ObsLayout::shared_width()` |
 //! | `rewards`     | f32     | N_max                          | `World::learning_rewards`: the team mean r (default) or r_i |
-//! | `active`      | u8      | N_max                          | [`Presence`] as u8          |
+//! | `active`      | u8      | N_max                          | [`crate::Presence`] as u8   |
 //! | `dones`       | u8      | 1                              | [`Done`] as u8              |
 //!
 //! Actions are one `u32` per env and slot (absent slots are ignored). An env whose episode ends
@@ -57,20 +57,6 @@ pub enum Done {
     Terminated = 1,
     /// The episode hit its length limit: the value of its last state still counts.
     Truncated = 2,
-}
-
-/// The `active` value of a slot at an observation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum Presence {
-    /// No agent: the slot is empty, or its agent disconnected. Nothing follows for it.
-    Absent = 0,
-    /// The agent acts on this observation.
-    Acts = 1,
-    /// A car frozen where it crashed (`vehicle.on_collision = "freeze"`): it stays in the world,
-    /// an obstacle to the others, and is still paid (its slot's share of the formation), so its
-    /// return runs on to the episode's end; its actions do nothing, so no policy trains on them.
-    Frozen = 2,
 }
 
 /// The caller's buffers for one step (layout in the module docs).

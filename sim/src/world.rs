@@ -28,10 +28,9 @@ use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
 use crate::leader::VirtualLeader;
 use crate::lidar::{Circle, Lidar, Nearest, NearestReturn, ObstacleGrid, Target};
-use crate::observation::{FeatureLengths, ObsLayout, ObservationWriter, Scene};
+use crate::observation::{FeatureLengths, ObsLayout, ObservationWriter, Presence, Scene};
 use crate::reward::{self, Reward};
 use crate::stats::{EpisodeAccumulator, EpisodeStats};
-use crate::vec_env::Presence;
 
 /// What [`World::reward`] returns (defined in [`crate::reward`]).
 pub use crate::reward::RewardParts;

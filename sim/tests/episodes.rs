@@ -4,8 +4,9 @@
 
 use std::sync::Arc;
 
+use sim::Presence;
 use sim::lidar::Circle;
-use sim::vec_env::{Done, Presence};
+use sim::vec_env::Done;
 use sim::world::World;
 use sim::{SimConfig, StepBuffers, VecEnv, WorldParams};
 
