@@ -256,7 +256,7 @@ fn an_element_outside_its_sections_domain_is_refused_naming_the_section_and_inde
     let corruptions: [(&str, Corruption); 7] = [
         ("`actions`[3] = 7", |w| w.actions[3] = 7),
         ("`dones`[5] = 3", |w| w.dones[5] = 3),
-        ("`active`[0] = 2", |w| w.active[0] = 2),
+        ("`active`[0] = 3", |w| w.active[0] = 3),
         ("`rewards`[1] = NaN", |w| w.rewards[1] = f32::NAN),
         ("`obs`[8] = inf", |w| w.obs[8] = f32::INFINITY),
         ("`teacher_probs`[2] = 1.5", |w| w.teacher_probs[2] = 1.5),
