@@ -406,7 +406,7 @@ mod eval {
             })
             .collect();
         assert_eq!(teams, vec![(4, 144.0), (3, 263.0)]);
-        // The shipped student recovers (back under 0.05 and staying there) from 93 % of the
+        // The shipped student recovers (back under 0.05 and staying there) from 98.5 % of the
         // disconnections over 100 episodes (docs/RESULTS.md); on these three, from all of them.
         let rate = summary["recovered_within_60_rate"].as_f64().unwrap();
         let steps = summary["recovery_steps_mean"].as_f64().unwrap();
