@@ -214,7 +214,13 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
                 .map_err(|e| Error::LearnerGone(format!("sending chunk {sequence}: {e:?}")))?;
         }
         ready.notify().map_err(ipc("notifying the learner"))?;
-        tracing::debug!(actor = settings.actor_id, sequence, delivered, "chunk sent");
+        tracing::debug!(
+            actor = settings.actor_id,
+            sequence,
+            delivered,
+            level = collector.level(),
+            "chunk sent"
+        );
         sequence += 1;
         sent_at_version += 1;
 

@@ -303,11 +303,20 @@ impl RunConfig {
             shared_width: layout.shared_width() as u32,
             actions: self.sim.vehicle.actions.len() as u32,
             hidden: HIDDEN as u32,
-            // Two episode records per environment: an episode lasts at least a step, and
-            // records beyond this wait for the next chunk, so none is lost.
-            max_episodes: (2 * r.envs_per_actor()) as u32,
+            max_episodes: Self::episodes_per_chunk(r.envs_per_actor(), r.chunk_steps) as u32,
             flags,
         }
+    }
+
+    /// Episode records a chunk of `steps` steps over `envs` environments holds: one per env and
+    /// step, as many as can end in it, since an episode lasts at least a step. A record that
+    /// does not fit waits in the actor for a later chunk (none is lost), so a smaller section
+    /// lets episodes that end faster than it drains pile up, and the learner reads ever older
+    /// ones: with two per env, cars arriving in ~19 steps left the metrics and the curriculum
+    /// seeing episodes from a million env steps back, the level never rising past 1
+    /// (docs/experiments/cars.md).
+    pub fn episodes_per_chunk(envs: usize, steps: usize) -> usize {
+        envs * steps
     }
 
     pub fn to_toml(&self) -> anyhow::Result<String> {
@@ -366,6 +375,45 @@ mod tests {
             err.contains("rollout.actors = 3") && err.contains("32"),
             "{err}"
         );
+    }
+
+    /// Episodes of one step each, the most a chunk can end: every one comes back in the chunk
+    /// it ended in, none waits for a later one.
+    #[test]
+    fn a_chunk_carries_every_episode_that_ended_in_it() {
+        use actors::rollout::{Collector, CollectorSettings};
+        use shm_schema::rollout_chunk::carve;
+        let mut sim = SimConfig::default();
+        sim.scenario.episode_length = 1;
+        sim.lidar.rays = 8;
+        let (envs, steps) = (3, 10);
+        let max_episodes = RunConfig::episodes_per_chunk(envs, steps);
+        let settings = CollectorSettings {
+            config: sim,
+            envs,
+            steps,
+            max_episodes,
+            seed: 1,
+            first_env: 0,
+            sim_threads: 1,
+            per_agent_policies: false,
+            distill: None,
+        };
+        let mut collector = Collector::new(&settings, 2).unwrap();
+        let dims = collector.dims();
+        let bytes = ChunkLayout::of(&dims).unwrap().bytes;
+        let mut buffer = vec![0u64; bytes / 8 + 16];
+        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
+        let skip = all.as_ptr().align_offset(shm_schema::ALIGNMENT);
+        for chunk in 0..3 {
+            let mut view = carve(&mut all[skip..skip + bytes], &dims).unwrap();
+            let ended = collector.fill(&mut view).unwrap();
+            // The staggered first episodes are warm-ups, cut and not reported; after them every
+            // step of every env ends one.
+            if chunk > 0 {
+                assert_eq!(ended, envs * steps, "chunk {chunk}");
+            }
+        }
     }
 
     #[test]
