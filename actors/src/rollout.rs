@@ -27,7 +27,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 use sim::vec_env::{Done, episode_seed};
-use sim::{EpisodeStats, SimConfig, StepBuffers, VecEnv, WorldParams};
+use sim::{EpisodeStats, Presence, SimConfig, StepBuffers, VecEnv, WorldParams};
 
 use crate::error::{Error, Result};
 use crate::policy::{ActorCritic, HIDDEN, ValueScale, log_softmax, sample_actions, zero_state};
@@ -398,7 +398,10 @@ impl Collector {
         // at an episode start: the state it carried was built on a team it was not trained for.
         let mut labellers = Vec::with_capacity(active.len() / slots);
         for (env, present) in active.chunks_exact(slots).enumerate() {
-            let n = present.iter().filter(|&&a| a != 0).count();
+            let n = present
+                .iter()
+                .filter(|&&a| a != Presence::Absent as u8)
+                .count();
             let Some(k) = distiller.teachers.iter().position(|t| t.agents == n) else {
                 return Err(Error::Distillation(format!(
                     "environment {env} has {n} agents present and no teacher is for {n} agents"
