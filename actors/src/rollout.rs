@@ -398,10 +398,7 @@ impl Collector {
         // at an episode start: the state it carried was built on a team it was not trained for.
         let mut labellers = Vec::with_capacity(active.len() / slots);
         for (env, present) in active.chunks_exact(slots).enumerate() {
-            let n = present
-                .iter()
-                .filter(|&&a| a != Presence::Absent as u8)
-                .count();
+            let n = present.iter().filter(|&&a| Presence::is_present(a)).count();
             let Some(k) = distiller.teachers.iter().position(|t| t.agents == n) else {
                 return Err(Error::Distillation(format!(
                     "environment {env} has {n} agents present and no teacher is for {n} agents"

@@ -152,7 +152,7 @@ impl VecEnv {
         }
         writable!(active = out.active.bind(py), "active");
         for (a, &byte) in active.iter_mut().zip(&out.active_bytes) {
-            *a = byte == Presence::Acts as u8;
+            *a = Presence::acts(byte);
         }
         writable!(terminated = out.terminated.bind(py), "terminated");
         writable!(truncated = out.truncated.bind(py), "truncated");

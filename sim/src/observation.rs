@@ -63,6 +63,18 @@ pub enum Presence {
     Frozen = 2,
 }
 
+impl Presence {
+    /// Whether an active-mask byte holds an agent, acting or frozen: its return runs on.
+    pub fn is_present(byte: u8) -> bool {
+        byte != Presence::Absent as u8
+    }
+
+    /// Whether an active-mask byte's agent acts on its observation: a policy trains on it.
+    pub fn acts(byte: u8) -> bool {
+        byte == Presence::Acts as u8
+    }
+}
+
 /// Floats per neighbour slot: range, cos, sin, present.
 pub const NEIGHBOUR_WIDTH: usize = 4;
 /// Floats of the destination block: range, cos, sin.
@@ -347,7 +359,7 @@ impl ObservationWriter {
         let sw = layout.shared_width();
         for i in 0..slots {
             let out = &mut shared[i * sw..(i + 1) * sw];
-            if active[i] == Presence::Absent as u8 {
+            if !Presence::is_present(active[i]) {
                 out.fill(0.0);
                 continue;
             }

@@ -282,7 +282,7 @@ impl Distiller {
             .map(|k| {
                 k.active[..steps * rows]
                     .iter()
-                    .map(|&a| (a == Presence::Acts as u8) as u8 as f32)
+                    .map(|&a| Presence::acts(a) as u8 as f32)
                     .collect()
             })
             .collect();
@@ -294,7 +294,7 @@ impl Distiller {
                 k.active[..steps * rows]
                     .chunks_exact(slots)
                     .flat_map(|env| {
-                        let present = env.iter().filter(|&&a| a != Presence::Absent as u8).count();
+                        let present = env.iter().filter(|&&a| Presence::is_present(a)).count();
                         std::iter::repeat_n(present as f32, slots)
                     })
                     .collect()

@@ -73,7 +73,7 @@ pub fn advantages(
             let (next_value, continues) = match dones[t * envs + row / slots] {
                 1 => (0.0, 0.0),
                 2 => (truncation_values[i], 0.0),
-                _ if active[i + rows] == Presence::Absent as u8 => (0.0, 0.0),
+                _ if !Presence::is_present(active[i + rows]) => (0.0, 0.0),
                 _ => (values[i + rows], 1.0),
             };
             let delta = rewards[i] + gamma * next_value - values[i];
@@ -98,7 +98,7 @@ mod tests {
             (0.0, false)
         } else if done == 2 {
             (c.truncation_values[i] as f64, false)
-        } else if c.active[i + rows] == Presence::Absent as u8 {
+        } else if !Presence::is_present(c.active[i + rows]) {
             (0.0, false)
         } else {
             (c.values[i + rows] as f64, true)

@@ -454,15 +454,13 @@ impl Mappo {
         }
         let masks: Vec<Vec<f32>> = chunks.iter().map(episode_masks).collect();
         let presence: Vec<&[u8]> = chunks.iter().map(|k| &k.active[..steps * rows]).collect();
-        let present = |p: u8| p != Presence::Absent as u8;
-        let acts = |p: u8| p == Presence::Acts as u8;
 
         // Explained variance and the normalizer update, over present samples.
         let mut present_targets = Vec::new();
         let mut present_residuals = Vec::new();
         for (k, chunk) in chunks.iter().enumerate() {
             for i in 0..steps * rows {
-                if present(presence[k][i]) {
+                if Presence::is_present(presence[k][i]) {
                     present_targets.push(targets[k][i]);
                     present_residuals.push(targets[k][i] - chunk.values[i]);
                 }
@@ -493,7 +491,7 @@ impl Mappo {
             .flat_map(|(a, m)| {
                 a.iter()
                     .zip(m.iter())
-                    .filter(|(_, m)| acts(**m))
+                    .filter(|(_, m)| Presence::acts(**m))
                     .map(|(a, _)| *a)
             })
             .collect();
@@ -565,8 +563,8 @@ impl Mappo {
             targets: column(owned(&targets))?,
             advantages: column(owned(&advantages))?,
             masks: column(owned(&masks))?,
-            acting: column(mask(&acts))?,
-            present: column(mask(&present))?,
+            acting: column(mask(&Presence::acts))?,
+            present: column(mask(&Presence::is_present))?,
             actor_h0: Tensor::from_vec(actor_h0, (sequences, hidden), &device)?,
             critic_h0: Tensor::from_vec(critic_h0, (sequences, hidden), &device)?,
         };
