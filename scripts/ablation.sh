@@ -4,11 +4,11 @@
 # whole recipe and with each ingredient put back to the paper's form (or the reference's update)
 # in turn, for every training seed, evaluates every final policy on
 # 40 episodes of eval seed 9000, and prints one Markdown table: E/G over the second half and on
-# the approach, progress, collision-free rate — mean and worst over the seeds.
+# the approach, progress, collision-free and arrival rates — mean and worst over the seeds.
 #
 #   SEEDS="0 1 2 3 4" VARIANTS="recipe alpha-5 no-cruise" AGENTS=4 scripts/ablation.sh [OUT_DIR]
 #
-# Runs go one after another (each uses every core; ~6 min each on the 2-core machine). OUT_DIR
+# Runs go one after another (each uses every core; 4–6 min each on the 2-core machine). OUT_DIR
 # (default runs/ablation) keeps the run directories and the table (table.md); a run whose
 # evaluation is on disk is not trained again, so an interrupted sweep picks up where it stopped.
 set -euo pipefail
@@ -69,8 +69,8 @@ done
 python3 - "$out" $variants <<'EOF' | tee "$out/table.md"
 import json, os, sys
 out, variants = sys.argv[1], sys.argv[2:]
-print("| variant | seeds | E/G, second half: mean (worst) | E/G, approach: mean (worst) | progress, m/s: mean (worst) | collision-free: mean (worst) |")
-print("|---|---:|---|---|---|---|")
+print("| variant | seeds | E/G, second half: mean (worst) | E/G, approach: mean (worst) | progress, m/s: mean (worst) | collision-free: mean (worst) | arrivals: mean (worst) |")
+print("|---|---:|---|---|---|---|---|")
 for v in variants:
     runs = sorted(d for d in os.listdir(out) if d.startswith(v + "-seed"))
     evals = [json.load(open(f"{out}/{d}/eval-9000.json")) for d in runs
@@ -84,5 +84,6 @@ for v in variants:
     print(f"| {v} | {len(evals)} | {stat('mean_formation_error_normalized', max, e4)} | "
           f"{stat('approach_formation_error_normalized', max, e4)} | "
           f"{stat('mean_progress_mps', min, lambda x: f'{x:.2f}')} | "
-          f"{stat('collision_free_rate', min, lambda x: f'{100 * x:.1f} %')} |")
+          f"{stat('collision_free_rate', min, lambda x: f'{100 * x:.1f} %')} | "
+          f"{stat('arrival_rate', min, lambda x: f'{100 * x:.0f} %')} |")
 EOF
