@@ -25,7 +25,7 @@ cargo build --release --quiet -p learner
 relform="${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"
 
 if [ ! -f "$leader_follower" ]; then
-  "$relform" train --no-progress --config configs/leader-follower.toml --train-config configs/train/paper.toml \
+  "$relform" train --no-progress --config configs/leader-follower.toml \
     --run-dir runs/leader-follower --total-env-steps 4M --curriculum 0:1M,1:750k,2:750k,3:1.5M
   "$relform" export --checkpoint runs/leader-follower --output "$leader_follower"
 fi
