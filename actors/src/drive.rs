@@ -207,7 +207,7 @@ impl VehicleRuntime {
         Ok(VehicleRuntime {
             policy: RecurrentPolicy::new(net, sample_seed)?,
             agent,
-            lidar: Lidar::new(config.lidar.rays, config.lidar.range),
+            lidar: Lidar::of(config),
             actions: ActionTable::new(&config.vehicle),
             obs: vec![0.0; layout.slots() * layout.width()],
             layout,
@@ -326,12 +326,21 @@ impl VehicleRuntime {
             let (s, c) = rb.bearing.sin_cos();
             Ok([rb.range, c, s])
         };
+        let neighbours = m
+            .neighbours
+            .iter()
+            .enumerate()
+            .map(|(k, n)| {
+                n.map(|rb| checked(format!("neighbours[{k}]"), &rb))
+                    .transpose()
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         let lidar_block = match (&m.lidar, &m.scan) {
             (Some(_), Some(_)) => {
                 return Err("fields `lidar` and `scan`: give one of them".into());
             }
             (Some(rb), None) => checked("lidar".into(), rb)?,
-            (None, Some(scan)) => self.nearest_of(scan)?,
+            (None, Some(scan)) => self.nearest_of(scan, &neighbours)?,
             (None, None) => [self.lidar.range(), 0.0, 0.0],
         };
         let destination = checked("destination".into(), &m.destination)?;
@@ -340,12 +349,11 @@ impl VehicleRuntime {
         // lays them out, `sim::config::NeighbourOrder`).
         let packed = self.neighbour_order == NeighbourOrder::Packed;
         let mut filled = 0;
-        for (k, neighbour) in m.neighbours.iter().enumerate() {
+        for (k, neighbour) in neighbours.iter().enumerate() {
             let block = &mut row[layout.neighbour(if packed { filled } else { k })];
             match neighbour {
-                Some(rb) => {
-                    let [range, c, s] = checked(format!("neighbours[{k}]"), rb)?;
-                    block.copy_from_slice(&[range, c, s, 1.0]);
+                Some([range, c, s]) => {
+                    block.copy_from_slice(&[*range, *c, *s, 1.0]);
                     filled += 1;
                 }
                 None if !packed => block.fill(0.0),
@@ -362,8 +370,13 @@ impl VehicleRuntime {
     }
 
     /// The lidar block of a whole scan: its shortest return within range (the lowest ray on
-    /// ties, as the simulator's), or nothing.
-    fn nearest_of(&self, scan: &[f32]) -> Result<[f32; 3], String> {
+    /// ties), passing over the returns on the `neighbours` (range, cos, sin) when the policy's
+    /// lidar masks teammates — as the simulator takes it ([`Lidar::nearest_in`]) — or nothing.
+    fn nearest_of(
+        &self,
+        scan: &[f32],
+        neighbours: &[Option<[f32; 3]>],
+    ) -> Result<[f32; 3], String> {
         if scan.len() != self.lidar.rays() {
             return Err(format!(
                 "field `scan`: {} ranges, the policy's lidar has {} rays",
@@ -371,19 +384,22 @@ impl VehicleRuntime {
                 self.lidar.rays()
             ));
         }
-        let mut best: Option<(usize, f32)> = None;
-        for (ray, &d) in scan.iter().enumerate() {
-            if !(d.is_finite() && d >= 0.0) {
-                return Err(format!("field `scan[{ray}]`: {d} is not a range ≥ 0"));
-            }
-            if d < self.lidar.range() && best.is_none_or(|(_, b)| d < b) {
-                best = Some((ray, d));
-            }
+        if let Some((ray, d)) = scan
+            .iter()
+            .enumerate()
+            .find(|(_, d)| !(d.is_finite() && **d >= 0.0))
+        {
+            return Err(format!("field `scan[{ray}]`: {d} is not a range ≥ 0"));
         }
-        Ok(match best {
-            Some((ray, d)) => {
-                let (s, c) = self.lidar.bearing(ray).sin_cos();
-                [d, c, s]
+        let teammates: Vec<[f32; 2]> = neighbours
+            .iter()
+            .flatten()
+            .map(|[range, c, s]| [range * c, range * s])
+            .collect();
+        Ok(match self.lidar.nearest_in(scan, &teammates) {
+            Some(hit) => {
+                let (s, c) = hit.bearing.sin_cos();
+                [hit.distance, c, s]
             }
             None => [self.lidar.range(), 0.0, 0.0],
         })
@@ -572,11 +588,33 @@ mod tests {
         for team_destination in [false, true] {
             let mut config = SimConfig::default();
             config.observation.team_destination = team_destination;
-            message_rows_match_the_simulators(&config);
+            let passed_over = message_rows_match_the_simulators(&config);
+            assert_eq!(
+                passed_over, 0,
+                "an unmasked lidar reads its shortest return"
+            );
         }
     }
 
-    fn message_rows_match_the_simulators(config: &SimConfig) {
+    /// With a lidar that masks teammates, the runtime masks a whole scan with the neighbours
+    /// the message gives, as the simulator masks its own: in a tight team, where the nearest
+    /// return is often a teammate, with obstacles from 0.5 m past the spawn square.
+    #[test]
+    fn a_scan_is_masked_with_the_messages_neighbours_as_the_simulator_masks_it() {
+        let mut config = SimConfig::default();
+        config.formation.side = 1.0;
+        config.scenario.obstacle_clearance = 0.5;
+        config.lidar.mask_teammates = Some(0.05);
+        let masked_returns = message_rows_match_the_simulators(&config);
+        assert!(
+            masked_returns > 0,
+            "no teammate was ever the nearest return"
+        );
+    }
+
+    /// Checks every agent's message rows against the simulator's over an episode; returns how
+    /// many of the rows' lidar readings passed over a shorter return (one on a teammate).
+    fn message_rows_match_the_simulators(config: &SimConfig) -> usize {
         let params = Arc::new(sim::WorldParams::new(config.clone()).unwrap());
         let mut runtimes: Vec<VehicleRuntime> = (0..4)
             .map(|i| {
@@ -589,13 +627,16 @@ mod tests {
         let w = params.layout.width();
         let mut random = crate::RandomController::new(3);
         let mut actions = [0u32; 4];
-        let mut seen_returns = 0;
+        let (mut seen_returns, mut masked_returns) = (0, 0);
         for _ in 0..60 {
             buffers.observe(&mut world);
             for (i, runtime) in runtimes.iter_mut().enumerate() {
                 let expected = &buffers.obs[i * w..(i + 1) * w];
                 let mut message = Message::observed(&world, &buffers.obs, i);
                 seen_returns += message.lidar.is_some() as usize;
+                let shortest = world.scan(i).into_iter().fold(f32::INFINITY, f32::min);
+                let read = message.lidar.map_or(params.lidar.range(), |rb| rb.range);
+                masked_returns += (shortest < read) as usize;
                 for scan in [None, Some(world.scan(i))] {
                     if scan.is_some() {
                         message.lidar = None;
@@ -612,6 +653,7 @@ mod tests {
             world.step(&actions, 0).unwrap();
         }
         assert!(seen_returns > 0, "the episode never came near anything");
+        masked_returns
     }
 
     /// A packed policy's runtime, sent messages in index order with gaps (links dropping at

@@ -127,6 +127,13 @@ pub struct LidarConfig {
     pub rays: usize,
     /// Maximum range R in m. (default: 2.0, the paper's code; MVE: 12.)
     pub range: f32,
+    /// Pass over the returns within this margin, m, of a teammate's body — its bounding circle
+    /// around the centre the agent already observes in its neighbour slots — so that the
+    /// shortest return is the nearest thing that is not a teammate ([`crate::lidar::Lidar::nearest_in`];
+    /// a deployed car's runtime masks the scan it is sent the same way, with the neighbours it is
+    /// sent). (default: none — the paper's lidar, which "can not distinguish whether the
+    /// detected object is an agent or an obstacle", §II-B.)
+    pub mask_teammates: Option<f32>,
 }
 
 /// The ideal formation q and how the formation error E(p, q) is computed (paper eq. 2).
@@ -453,6 +460,7 @@ impl Default for LidarConfig {
         LidarConfig {
             rays: 60,
             range: 2.0,
+            mask_teammates: None,
         }
     }
 }
@@ -807,6 +815,9 @@ impl SimConfig {
         }
 
         positive("lidar.range", c.lidar.range)?;
+        if let Some(margin) = c.lidar.mask_teammates {
+            non_negative("lidar.mask_teammates", margin)?;
+        }
 
         let f = &c.formation;
         positive("formation.side", f.side)?;

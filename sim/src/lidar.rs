@@ -1,5 +1,7 @@
 //! The 2-D lidar (paper §II-B, observation 3): M rays evenly over 2π relative to the heading,
-//! range R, seeing obstacles and other agents alike.
+//! range R, seeing obstacles and other agents alike; its observation is the shortest return
+//! d_im = min d_i and its bearing θ_im, or, with `lidar.mask_teammates`, the shortest return
+//! that is not on a teammate ([`Lidar::nearest_in`]).
 //!
 //! Rays are cast with parry2d (`Ball` and `Cuboid` ray casts). A scan does not test every ray
 //! against every entity: the world's [`ObstacleGrid`] (a uniform grid, the broad phase) yields
@@ -12,6 +14,7 @@ use parry2d::query::{PointQuery, Ray, RayCast};
 use parry2d::shape::{Ball, Cuboid};
 use std::f32::consts::TAU;
 
+use crate::config::SimConfig;
 use crate::kinematics::{length, wrap_angle};
 
 /// An obstacle: a circle (MVE's cylinders seen from above).
@@ -71,6 +74,9 @@ pub struct Lidar {
     range: f32,
     /// (cos, sin) of ray k's bearing 2πk/M.
     directions: Vec<[f32; 2]>,
+    /// Returns within this distance of a teammate's centre are passed over
+    /// (`lidar.mask_teammates` plus the body's bounding radius); `None`: every return counts.
+    teammate_mask_radius: Option<f32>,
 }
 
 /// The shortest return of a scan: distance and bearing relative to the heading.
@@ -88,7 +94,53 @@ impl Lidar {
                 [c, s]
             })
             .collect();
-        Lidar { range, directions }
+        Lidar {
+            range,
+            directions,
+            teammate_mask_radius: None,
+        }
+    }
+
+    /// The lidar `config` describes, its teammate mask (`lidar.mask_teammates`) sized for the
+    /// vehicles' bodies.
+    pub fn of(config: &SimConfig) -> Self {
+        let [length, width] = config.vehicle.body;
+        Lidar {
+            teammate_mask_radius: config
+                .lidar
+                .mask_teammates
+                .map(|margin| 0.5 * length.hypot(width) + margin),
+            ..Lidar::new(config.lidar.rays, config.lidar.range)
+        }
+    }
+
+    /// Whether returns on teammates are passed over ([`Lidar::nearest_in`]).
+    pub fn masks_teammates(&self) -> bool {
+        self.teammate_mask_radius.is_some()
+    }
+
+    /// The shortest return of `scan` (one distance per ray; at or beyond the range: nothing)
+    /// within range, the lowest ray on ties — passing over, when the lidar masks teammates,
+    /// every return whose point lies within the mask's radius of one of `teammates` (their
+    /// centres in the vehicle's frame, m: x ahead, y to the left). The simulator's masked
+    /// observation and a deployed car's runtime both take it from here.
+    pub fn nearest_in(&self, scan: &[f32], teammates: &[[f32; 2]]) -> Option<NearestReturn> {
+        debug_assert_eq!(scan.len(), self.rays());
+        let on_teammate = |ray: usize, d: f32| {
+            self.teammate_mask_radius.is_some_and(|radius| {
+                let [c, s] = self.directions[ray];
+                teammates
+                    .iter()
+                    .any(|t| length(d * c - t[0], d * s - t[1]) < radius)
+            })
+        };
+        let mut nearest = Nearest::new(self.range);
+        for (ray, &d) in scan.iter().enumerate() {
+            if d < self.range && !on_teammate(ray, d) {
+                nearest.offer(ray, d);
+            }
+        }
+        nearest.get(self)
     }
 
     pub fn rays(&self) -> usize {

@@ -82,7 +82,7 @@ impl WorldParams {
             .map(|e| (e.step, e.agent))
             .collect();
         schedule.sort_unstable();
-        let lidar = Lidar::new(config.lidar.rays, config.lidar.range);
+        let lidar = Lidar::of(&config);
         let layout = ObsLayout::of(&config);
         Ok(WorldParams {
             kinematics: Kinematics::new(&config.vehicle),
@@ -794,8 +794,11 @@ impl World {
         if p.lidar.rays() == 0 {
             return None;
         }
-        let mut nearest = Nearest::new(p.lidar.range());
+        if p.lidar.masks_teammates() {
+            return self.scan_nearest_past_teammates(i);
+        }
         let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
+        let mut nearest = Nearest::new(p.lidar.range());
         self.for_each_lidar_target(i, |t| match p.lidar.contact_ray(origin, heading, t) {
             Some(ray) => nearest.offer(ray, 0.0),
             None => p
@@ -803,6 +806,36 @@ impl World {
                 .cast(origin, heading, t, &mut |ray, d| nearest.offer(ray, d)),
         });
         nearest.get(&p.lidar)
+    }
+
+    /// Agent i's shortest return that is not on a teammate (`lidar.mask_teammates`), from its
+    /// whole scan as a deployed car's runtime takes it. Inside an obstacle, the contact reading
+    /// ([`Lidar::contact_ray`]).
+    fn scan_nearest_past_teammates(&self, i: usize) -> Option<NearestReturn> {
+        let lidar = &self.params.lidar;
+        let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
+        let mut contact = None;
+        self.obstacles.for_each_near(origin, lidar.range(), |c| {
+            contact = contact.or_else(|| lidar.contact_ray(origin, heading, &Target::Circle(*c)));
+        });
+        if let Some(ray) = contact {
+            return Some(NearestReturn {
+                distance: 0.0,
+                bearing: lidar.bearing(ray),
+            });
+        }
+        let (sin_h, cos_h) = heading.sin_cos();
+        let teammates: Vec<[f32; 2]> = (0..self.vehicles.len())
+            .filter(|&j| j != i && self.active[j])
+            .map(|j| {
+                let (dx, dy) = (
+                    self.centres[j][0] - origin[0],
+                    self.centres[j][1] - origin[1],
+                );
+                [dx * cos_h + dy * sin_h, dy * cos_h - dx * sin_h]
+            })
+            .collect();
+        lidar.nearest_in(&self.scan(i), &teammates)
     }
 
     /// Agent i's full scan: the distance of every ray (the range where nothing is hit).

@@ -169,6 +169,52 @@ fn the_contact_ray_points_at_the_centre_of_the_target_the_sensor_is_inside() {
 }
 
 #[test]
+fn the_nearest_return_past_teammates_skips_the_rays_that_end_on_them() {
+    let mut config = sim::SimConfig::default();
+    config.vehicle.body = [0.3, 0.4];
+    config.lidar.rays = 4;
+    config.lidar.range = 5.0;
+    config.lidar.mask_teammates = Some(0.1);
+    let masked = Lidar::of(&config);
+    // Rays ahead, left, behind, right. A teammate centred 1 m ahead (mask radius 0.25 + 0.1):
+    // the return at 0.9 m ahead lies on it, those at 0.5 m to the left and 0.2 m behind do
+    // not; 5.0 to the right is no return.
+    let scan = [0.9, 0.5, 0.2, 5.0];
+    let teammate = [[1.0, 0.0]];
+    let hit = masked.nearest_in(&scan, &teammate).unwrap();
+    assert_eq!(
+        (hit.distance, hit.bearing),
+        (0.2, masked.bearing(2)),
+        "{hit:?}"
+    );
+    // A teammate 0.3 m behind covers the 0.2 m return too (0.1 m from its centre).
+    let hit = masked
+        .nearest_in(&scan, &[[1.0, 0.0], [-0.3, 0.0]])
+        .unwrap();
+    assert_eq!(
+        (hit.distance, hit.bearing),
+        (0.5, masked.bearing(1)),
+        "{hit:?}"
+    );
+    // Without the mask, or with no teammates, the shortest return is the shortest range.
+    config.lidar.mask_teammates = None;
+    let plain = Lidar::of(&config);
+    assert!(!plain.masks_teammates() && masked.masks_teammates());
+    assert_eq!(plain.nearest_in(&scan, &teammate).unwrap().distance, 0.2);
+    let everything = masked.nearest_in(&[0.9, 0.5, 0.9, 0.5], &[]).unwrap();
+    assert_eq!(
+        (everything.distance, everything.bearing),
+        (0.5, masked.bearing(1))
+    );
+    // Every return on a teammate: nothing.
+    assert!(
+        masked
+            .nearest_in(&[0.9, 5.0, 5.0, 5.0], &teammate)
+            .is_none()
+    );
+}
+
+#[test]
 fn the_grid_yields_every_obstacle_within_reach() {
     let mut circles = Vec::new();
     let mut x = 0.37f32;

@@ -1,7 +1,7 @@
 //! The world as a whole: observations, rewards, disconnections, determinism, buffer layout and
 //! configuration errors.
 
-use std::f32::consts::PI;
+use std::f32::consts::{FRAC_PI_2, PI};
 use std::sync::Arc;
 
 use sim::config::{
@@ -87,6 +87,7 @@ fn relative_observations_are_unchanged_when_the_world_is_rotated_and_translated(
         lidar: sim::config::LidarConfig {
             rays: 360,
             range: 2.0,
+            ..Default::default()
         },
         ..paper_config()
     };
@@ -279,6 +280,62 @@ fn the_lidar_sees_other_agents_bodies() {
     assert!(world.lidar_nearest(2).is_none());
     let lidar = &b.obs[p.layout.lidar()];
     assert!((lidar[0] - 1.4).abs() < 1e-5 && (lidar[1] - 1.0).abs() < 1e-6);
+}
+
+#[test]
+fn a_lidar_that_masks_teammates_reads_the_obstacle_behind_them() {
+    let mut config = paper_config();
+    config.lidar.mask_teammates = Some(0.05);
+    let p = params(config);
+    let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();
+    let v = facing;
+    // Agent 1's 0.2 m box 0.6 m straight ahead of agent 0 (its face 0.5 m away, what the paper's
+    // lidar reads), an obstacle of radius 0.2 whose centre is 1.2 m to agent 0's left (its
+    // surface 1.0 m away); agents 2 and 3 alone far away, 0.5 m apart.
+    world
+        .place(
+            &[
+                v(0.0, 0.0, 0.0),
+                v(0.6, 0.0, 0.0),
+                v(-10.0, 10.0, 0.0),
+                v(-10.5, 10.0, 0.0),
+            ],
+            &[Circle {
+                centre: [0.0, 1.2],
+                radius: 0.2,
+            }],
+            [40.0, 0.0],
+        )
+        .unwrap();
+    let b = observe(&mut world);
+    let hit = world
+        .lidar_nearest(0)
+        .expect("the obstacle is within range");
+    assert!(
+        (hit.distance - 1.0).abs() < 1e-4 && (hit.bearing - PI / 2.0).abs() < 1e-5,
+        "{hit:?}"
+    );
+    // Agent 1 reads the same obstacle, 1.14 m away behind its left, past agent 0 0.5 m behind it.
+    let behind = world.lidar_nearest(1).unwrap();
+    assert!(
+        behind.distance > 1.14 && behind.distance < 1.16 && behind.bearing > FRAC_PI_2,
+        "{behind:?}"
+    );
+    // Agents 2 and 3 see nothing but each other within their 2 m: masked, nothing is left.
+    assert!(world.lidar_nearest(2).is_none() && world.lidar_nearest(3).is_none());
+    // The scan itself still sees the teammate, as a real lidar does.
+    assert!((world.scan(0)[0] - 0.5).abs() < 1e-5);
+    let lidar = &b.obs[p.layout.lidar()];
+    assert!(
+        (lidar[0] - 1.0).abs() < 1e-4 && lidar[2] > 0.999,
+        "{lidar:?}"
+    );
+    let row2 = &b.obs[2 * p.layout.width()..3 * p.layout.width()];
+    assert_eq!(
+        row2[p.layout.lidar()],
+        [2.0, 0.0, 0.0],
+        "agent 2: nothing in range"
+    );
 }
 
 #[test]
@@ -1101,6 +1158,15 @@ mod config_errors {
         let e = error_of("[reward.clearance]\nagent_obstacle = -0.1\n");
         assert!(
             e.contains("reward.clearance.agent_obstacle") && e.contains("-0.1"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_negative_teammate_mask_is_named_with_its_value() {
+        let e = error_of("[lidar]\nmask_teammates = -0.05\n");
+        assert!(
+            e.contains("lidar.mask_teammates") && e.contains("-0.05"),
             "{e}"
         );
     }
