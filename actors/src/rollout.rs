@@ -53,6 +53,8 @@ pub struct CollectorSettings {
     pub first_env: usize,
     /// Threads stepping the environments (a private pool, apart from candle's).
     pub sim_threads: usize,
+    /// Share of episodes started below the curriculum's level (`sim::World::set_rehearsal`).
+    pub rehearsal: f32,
     /// Separated per-agent policies instead of one shared.
     pub per_agent_policies: bool,
     /// Collect for distillation instead of MAPPO (module docs).
@@ -132,13 +134,14 @@ impl Collector {
     pub fn new(settings: &CollectorSettings, policy_seed: u64) -> Result<Self> {
         let level = settings.config.scenario.level;
         let params = Arc::new(WorldParams::new(settings.config.clone())?);
-        let env = VecEnv::part_of_run(
+        let mut env = VecEnv::part_of_run(
             params,
             settings.first_env..settings.first_env + settings.envs,
             level,
             settings.seed,
             settings.sim_threads,
         )?;
+        env.set_rehearsal(settings.rehearsal)?;
         let layout = env.layout();
         let policy =
             ActorCritic::for_scenario(env.params(), settings.per_agent_policies, policy_seed)?;
@@ -567,6 +570,7 @@ mod tests {
             seed: 1,
             first_env: 0,
             sim_threads: 1,
+            rehearsal: 0.0,
             per_agent_policies: false,
             distill: Some(DistillSettings {
                 teachers: teachers.clone(),
@@ -626,6 +630,7 @@ mod tests {
             seed: 1,
             first_env: 0,
             sim_threads: 1,
+            rehearsal: 0.0,
             per_agent_policies: false,
             distill: None,
         };

@@ -223,6 +223,13 @@ impl VecEnv {
         self.worlds.iter_mut().try_for_each(|w| w.set_level(level))
     }
 
+    /// The share of episodes started at a lower level ([`crate::World::set_rehearsal`]).
+    pub fn set_rehearsal(&mut self, share: f32) -> Result<()> {
+        self.worlds
+            .iter_mut()
+            .try_for_each(|w| w.set_rehearsal(share))
+    }
+
     /// Writes the current observations (after construction, or to re-read them); rewards and
     /// their components are zeroed and dones set to running.
     pub fn observe(&mut self, out: StepBuffers<'_>) -> Result<()> {

@@ -162,7 +162,13 @@ pub enum StepOutcome {
 #[derive(Debug, Clone)]
 pub struct World {
     params: Arc<WorldParams>,
+    /// The curriculum level episodes start at ([`World::set_level`]).
+    curriculum_level: usize,
+    /// The level of the current episode: the curriculum's, or a lower one drawn by the
+    /// rehearsal.
     level: usize,
+    /// Share of episodes started at a lower level ([`World::set_rehearsal`]).
+    rehearsal: f32,
     seed: u64,
     rng: Pcg64Mcg,
     t: u32,
@@ -202,7 +208,9 @@ impl World {
         params.config.density(level)?;
         let n = params.config.agents;
         let mut world = World {
+            curriculum_level: level,
             level,
+            rehearsal: 0.0,
             seed,
             rng: Pcg64Mcg::seed_from_u64(seed),
             t: 0,
@@ -239,7 +247,24 @@ impl World {
     /// Sets the curriculum level of the next episodes (the current one keeps its obstacles).
     pub fn set_level(&mut self, level: usize) -> Result<()> {
         self.params.config.density(level)?;
-        self.level = level;
+        self.curriculum_level = level;
+        Ok(())
+    }
+
+    /// Starts a share of the next episodes (drawn from each episode's seed) at a level below the
+    /// curriculum's, uniformly among the lower ones, so that training at level k keeps meeting
+    /// the rooms of the levels it has left: a policy trained on into obstacle fields forgets
+    /// the empty room otherwise (docs/experiments/cars.md). Training's, not evaluation's:
+    /// `relform eval` runs every episode at the level it is given. 0 (the default) turns it off.
+    pub fn set_rehearsal(&mut self, share: f32) -> Result<()> {
+        if !(share.is_finite() && (0.0..1.0).contains(&share)) {
+            return Err(Error::config(
+                "rehearsal",
+                share,
+                "a share of episodes in [0, 1)",
+            ));
+        }
+        self.rehearsal = share;
         Ok(())
     }
 
@@ -250,6 +275,10 @@ impl World {
         let s = &cfg.scenario;
         self.seed = seed;
         self.rng = Pcg64Mcg::seed_from_u64(seed);
+        self.level = self.curriculum_level;
+        if self.rehearsal > 0.0 && self.level > 0 && self.rng.random::<f32>() < self.rehearsal {
+            self.level = self.rng.random_range(0..self.curriculum_level);
+        }
         self.clear_team();
 
         // Spawn: uniform in the square, random heading, bounding circles apart by spawn_gap.
@@ -870,6 +899,7 @@ impl World {
         self.seed
     }
 
+    /// The curriculum level of the current episode (below the one set while it rehearses).
     pub fn level(&self) -> usize {
         self.level
     }

@@ -339,6 +339,47 @@ fn a_lidar_that_masks_teammates_reads_the_obstacle_behind_them() {
 }
 
 #[test]
+fn a_rehearsing_world_starts_a_share_of_its_episodes_at_the_lower_levels() {
+    let p = params(SimConfig::default());
+    let mut world = World::new(Arc::clone(&p), 3, 1).unwrap();
+    world.set_rehearsal(0.4).unwrap();
+    let episodes = 2000;
+    let mut at = [0usize; 5];
+    for seed in 0..episodes {
+        world.reset(seed);
+        let level = world.level();
+        at[level] += 1;
+        // The episode's obstacles are its own level's: as many as its density asks for.
+        let expected = (p.config().density(level).unwrap()
+            * p.config().scenario.obstacle_area(world.destination()[0]))
+        .round() as usize;
+        assert_eq!(
+            world.obstacles().len(),
+            expected,
+            "seed {seed}, level {level}"
+        );
+        assert_eq!(world.episode_stats().level, level, "seed {seed}");
+    }
+    // 60 % at level 3, the other 40 % spread evenly over levels 0–2 (binomial bounds, ±4σ).
+    let share = |n: usize| n as f64 / episodes as f64;
+    assert!((share(at[3]) - 0.6).abs() < 0.045, "{at:?}");
+    for level in 0..3 {
+        assert!((share(at[level]) - 0.4 / 3.0).abs() < 0.031, "{at:?}");
+    }
+    assert_eq!(at[4], 0, "never above the curriculum's level");
+
+    // Nothing lies below level 0, and a share outside [0, 1) is refused by name.
+    let mut level_0 = World::new(Arc::clone(&p), 0, 1).unwrap();
+    level_0.set_rehearsal(0.9).unwrap();
+    for seed in 0..50 {
+        level_0.reset(seed);
+        assert_eq!(level_0.level(), 0);
+    }
+    let e = level_0.set_rehearsal(1.0).unwrap_err().to_string();
+    assert!(e.contains("rehearsal") && e.contains("1.0"), "{e}");
+}
+
+#[test]
 fn an_agent_inside_an_obstacle_reads_it_at_zero_toward_its_centre() {
     let p = params(paper_config());
     let mut world = World::new(Arc::clone(&p), 0, 1).unwrap();

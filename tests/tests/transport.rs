@@ -46,6 +46,7 @@ fn launch(run_id: u64, chunks_per_version: Option<u64>) -> ActorLaunch {
         max_episodes: 4,
         seed: 41,
         sim_threads: 1,
+        rehearsal: 0.0,
         policy_seed: 9,
         per_agent_policies: false,
         chunks_per_version,
@@ -66,6 +67,7 @@ fn local_collector(l: &ActorLaunch, actor: u32) -> Collector {
         seed: l.seed,
         first_env: actor as usize * l.envs,
         sim_threads: l.sim_threads,
+        rehearsal: l.rehearsal,
         per_agent_policies: l.per_agent_policies,
         distill: None,
     };

@@ -969,6 +969,7 @@ mod tests {
             seed: 4,
             first_env: 0,
             sim_threads: 1,
+            rehearsal: 0.0,
             per_agent_policies: per_agent,
             distill: None,
         };

@@ -56,6 +56,11 @@ pub struct RolloutConfig {
     pub mode: RolloutMode,
     /// Threads stepping one actor's environments. (default 1.)
     pub sim_threads: usize,
+    /// Share of episodes an actor starts at a level below the curriculum's, uniformly among
+    /// the lower ones, so that what was learned there is kept (`sim::World::set_rehearsal`).
+    /// (default 0; the cars' training file: docs/experiments/cars.md.)
+    #[serde(default, skip_serializing_if = "is_zero_share")]
+    pub rehearsal: f32,
 }
 
 /// The `[rollout]` table as a file or the flags give it: every key optional. `envs` is the
@@ -72,6 +77,7 @@ pub struct RolloutTable {
     pub chunks_per_actor: Option<usize>,
     pub mode: Option<RolloutMode>,
     pub sim_threads: Option<usize>,
+    pub rehearsal: Option<f32>,
 }
 
 impl RolloutTable {
@@ -108,6 +114,7 @@ impl RolloutTable {
             chunks_per_actor: self.chunks_per_actor.unwrap_or(defaults.chunks_per_actor),
             mode: self.mode.unwrap_or(defaults.mode),
             sim_threads: self.sim_threads.unwrap_or(defaults.sim_threads),
+            rehearsal: self.rehearsal.unwrap_or(defaults.rehearsal),
         };
         config.validate()?;
         Ok(config)
@@ -132,6 +139,7 @@ impl Default for RolloutConfig {
             chunks_per_actor: 1,
             mode: RolloutMode::Sync,
             sim_threads: 1,
+            rehearsal: 0.0,
         }
     }
 }
@@ -153,6 +161,10 @@ pub fn default_actors(envs: usize, remote: usize) -> usize {
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
+}
+
+fn is_zero_share(share: &f32) -> bool {
+    *share == 0.0
 }
 
 impl RolloutConfig {
@@ -186,6 +198,13 @@ impl RolloutConfig {
                     "must be ≥ 1",
                 ));
             }
+        }
+        if !(self.rehearsal.is_finite() && (0.0..1.0).contains(&self.rehearsal)) {
+            return Err(ConfigError::out_of_range(
+                "rollout.rehearsal",
+                self.rehearsal,
+                "a share of episodes in [0, 1)",
+            ));
         }
         if !self.envs.is_multiple_of(self.actors + self.remote_actors) {
             return Err(ConfigError::out_of_range(
@@ -344,6 +363,10 @@ mod tests {
             let file = TrainFile::from_file(&path).unwrap_or_else(|e| panic!("{e:#}"));
             let rollout = file.rollout.resolve().unwrap();
             file.mappo.validate(rollout.chunk_steps).unwrap();
+            if let Some(plan) = &file.curriculum {
+                plan.validate(SimConfig::default().curriculum.densities.len())
+                    .unwrap();
+            }
             seen += 1;
         }
         assert!(seen >= 1, "configs/train holds the training files");
@@ -377,6 +400,19 @@ mod tests {
         );
     }
 
+    #[test]
+    fn a_rehearsal_share_outside_zero_to_one_is_named_with_its_value() {
+        assert_eq!(rollout("rehearsal = 0.2").unwrap().rehearsal, 0.2);
+        assert_eq!(rollout("").unwrap().rehearsal, 0.0);
+        for share in ["1.0", "-0.1", "nan"] {
+            let err = rollout(&format!("rehearsal = {share}")).unwrap_err();
+            assert!(
+                err.contains("rollout.rehearsal") && err.contains("[0, 1)"),
+                "{share}: {err}"
+            );
+        }
+    }
+
     /// Episodes of one step each, the most a chunk can end: every one comes back in the chunk
     /// it ended in, none waits for a later one.
     #[test]
@@ -396,6 +432,7 @@ mod tests {
             seed: 1,
             first_env: 0,
             sim_threads: 1,
+            rehearsal: 0.0,
             per_agent_policies: false,
             distill: None,
         };

@@ -296,6 +296,7 @@ impl Distillation {
             max_episodes: dims.max_episodes as usize,
             seed: self.config.seed,
             sim_threads: r.sim_threads,
+            rehearsal: r.rehearsal,
             policy_seed: self.config.seed,
             per_agent_policies: false,
             chunks_per_version: Some(r.chunks_per_actor as u64),

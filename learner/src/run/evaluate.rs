@@ -1152,6 +1152,7 @@ mod tests {
             seed: 5,
             first_env: 0,
             sim_threads: 1,
+            rehearsal: 0.0,
             per_agent_policies: false,
             distill: None,
         };

@@ -47,6 +47,9 @@ pub struct ActorLaunch {
     pub seed: u64,
     /// Threads stepping an actor's environments.
     pub sim_threads: usize,
+    /// Share of episodes started below the curriculum's level (`rollout.rehearsal`).
+    #[serde(default)]
+    pub rehearsal: f32,
     /// Seed of the initial network.
     pub policy_seed: u64,
     /// Separated per-agent policies instead of one shared.
@@ -119,6 +122,7 @@ impl ActorLaunch {
             seed: self.seed,
             first_env: actor_id as usize * self.envs,
             sim_threads: self.sim_threads,
+            rehearsal: self.rehearsal,
             per_agent_policies: self.per_agent_policies,
             distill,
         })
@@ -231,6 +235,7 @@ mod tests {
             max_episodes: 2 * envs,
             seed: 17,
             sim_threads: 1,
+            rehearsal: 0.0,
             policy_seed: 3,
             per_agent_policies: false,
             chunks_per_version: None,

@@ -250,6 +250,7 @@ impl Trainer {
             // A resumed run must not replay the episodes it already trained on.
             seed: sim::vec_env::episode_seed(self.config.seed, 0, self.iteration),
             sim_threads: r.sim_threads,
+            rehearsal: r.rehearsal,
             policy_seed: self.config.seed,
             per_agent_policies: self.config.mappo.per_agent_policies,
             chunks_per_version: (r.mode == RolloutMode::Sync).then_some(r.chunks_per_actor as u64),

@@ -483,6 +483,7 @@ fn rollout(args: &TransportBench) -> anyhow::Result<Line> {
         seed: 1,
         first_env: 0,
         sim_threads: 1,
+        rehearsal: 0.0,
         per_agent_policies: false,
         distill: None,
     };
