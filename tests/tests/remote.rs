@@ -344,6 +344,10 @@ fn a_link_down_for_5_s_training_goes_on_and_the_host_rejoins_without_gaps() {
     let before = metrics(&scene.run).len();
     scene.pair.set_host_link(false);
     std::thread::sleep(Duration::from_secs(5));
+    // Down for 5 s, and on until an iteration ends: on a loaded machine 5 s may hold none.
+    wait_until("an iteration during the outage", LIMIT, &logs, || {
+        metrics(&scene.run).len() > before
+    });
     let during: Vec<serde_json::Value> = metrics(&scene.run).split_off(before);
     scene.pair.set_host_link(true);
     let chunks_after_outage = count(&scene.run, "far", "chunks");
