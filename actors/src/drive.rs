@@ -597,14 +597,18 @@ mod tests {
     }
 
     /// With a lidar that masks teammates, the runtime masks a whole scan with the neighbours
-    /// the message gives, as the simulator masks its own: in a tight team, where the nearest
-    /// return is often a teammate, with obstacles from 0.5 m past the spawn square.
+    /// the message gives, as the simulator masks its own with the neighbours it heard: in a
+    /// tight team, where the nearest return is often a teammate, with obstacles from 0.5 m past
+    /// the spawn square, noisy ranges and lost links.
     #[test]
     fn a_scan_is_masked_with_the_messages_neighbours_as_the_simulator_masks_it() {
         let mut config = SimConfig::default();
         config.formation.side = 1.0;
         config.scenario.obstacle_clearance = 0.5;
         config.lidar.mask_teammates = Some(0.05);
+        // Noisy neighbours, some not heard: the runtime masks with what the message gives.
+        config.sensing.range_noise_std = 0.05;
+        config.sensing.link_dropout = 0.3;
         let masked_returns = message_rows_match_the_simulators(&config);
         assert!(
             masked_returns > 0,

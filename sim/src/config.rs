@@ -127,11 +127,11 @@ pub struct LidarConfig {
     pub rays: usize,
     /// Maximum range R in m. (default: 2.0, the paper's code; MVE: 12.)
     pub range: f32,
-    /// Pass over the returns within this margin, m, of a teammate's body — its bounding circle
-    /// around the centre the agent already observes in its neighbour slots — so that the
-    /// shortest return is the nearest thing that is not a teammate ([`crate::lidar::Lidar::nearest_in`];
+    /// Pass over the returns within this margin, m, of a heard teammate's body — its bounding
+    /// circle around the centre the agent observes in its neighbour slot — so that the shortest
+    /// return is the nearest thing that is not a teammate ([`crate::lidar::Lidar::nearest_in`];
     /// a deployed car's runtime masks the scan it is sent the same way, with the neighbours it is
-    /// sent). (default: none — the paper's lidar, which "can not distinguish whether the
+    /// sent). A neighbour not heard (link dropout) is not masked. (default: none — the paper's lidar, which "can not distinguish whether the
     /// detected object is an agent or an obstacle", §II-B.)
     pub mask_teammates: Option<f32>,
 }
@@ -817,6 +817,12 @@ impl SimConfig {
         positive("lidar.range", c.lidar.range)?;
         if let Some(margin) = c.lidar.mask_teammates {
             non_negative("lidar.mask_teammates", margin)?;
+            check(
+                c.scenario.task != Task::LeaderFollower,
+                "lidar.mask_teammates",
+                margin,
+                "the mask reads the neighbour slots, which in the leader-follower task hold the leader",
+            )?;
         }
 
         let f = &c.formation;

@@ -47,7 +47,7 @@ use std::ops::Range;
 use crate::config::{NeighbourOrder, SensingConfig, SimConfig};
 use crate::kinematics::{VehicleState, length};
 use crate::leader::VirtualLeader;
-use crate::lidar::NearestReturn;
+use crate::lidar::{Lidar, NearestReturn};
 
 /// The `active` value of a slot at an observation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -226,8 +226,23 @@ pub(crate) struct Scene<'a> {
     pub destination: [f32; 2],
     /// The leader-follower task's leader and where it is now; `None` in the formation task.
     pub leader: Option<(&'a VirtualLeader, [f32; 2])>,
-    /// Every agent's shortest lidar return (read for the active agents).
-    pub lidar_nearest: &'a [Option<NearestReturn>],
+    pub lidar: LidarReadings<'a>,
+}
+
+/// What the lidar blocks are written from.
+pub(crate) enum LidarReadings<'a> {
+    /// Every agent's shortest return (read for the active agents).
+    Nearest(&'a [Option<NearestReturn>]),
+    /// Every agent's whole scan, read past the teammates it hears this step, at the ranges and
+    /// bearings its neighbour blocks give (`lidar.mask_teammates`), as a deployed car's
+    /// runtime reads a scan past the neighbours of its message. A reading already in
+    /// `readings` (the contact reading of an agent inside an obstacle) stands; the others are
+    /// written there.
+    PastHeardTeammates {
+        lidar: &'a Lidar,
+        scans: &'a [Vec<f32>],
+        readings: &'a mut [Option<NearestReturn>],
+    },
 }
 
 /// Writes the observations of the layout above, with the scenario's sensing, resolved once.
@@ -268,7 +283,7 @@ impl ObservationWriter {
     /// from `rng`.
     pub(crate) fn write(
         &self,
-        scene: &Scene<'_>,
+        mut scene: Scene<'_>,
         rng: &mut Pcg64Mcg,
         obs: &mut [f32],
         shared: &mut [f32],
@@ -347,7 +362,25 @@ impl ObservationWriter {
                 layout.write_team_destination(row);
             }
 
-            let lidar_block = match scene.lidar_nearest[i] {
+            let reading = match &mut scene.lidar {
+                LidarReadings::Nearest(nearest) => nearest[i],
+                LidarReadings::PastHeardTeammates {
+                    lidar,
+                    scans,
+                    readings,
+                } => {
+                    if readings[i].is_none() {
+                        let heard: Vec<[f32; 2]> = (0..slots - 1)
+                            .map(|k| &row[layout.neighbour(k)])
+                            .filter(|block| block[3] == 1.0)
+                            .map(|block| [block[0] * block[1], block[0] * block[2]])
+                            .collect();
+                        readings[i] = lidar.nearest_in(&scans[i], &heard);
+                    }
+                    readings[i]
+                }
+            };
+            let lidar_block = match reading {
                 Some(hit) => {
                     let (s, c) = hit.bearing.sin_cos();
                     [hit.distance, c, s]

@@ -28,7 +28,9 @@ use crate::formation::{ErrorOptions, IdealFormation};
 use crate::kinematics::{ActionTable, Kinematics, VehicleState, length};
 use crate::leader::VirtualLeader;
 use crate::lidar::{Circle, Lidar, Nearest, NearestReturn, ObstacleGrid, Target};
-use crate::observation::{FeatureLengths, ObsLayout, ObservationWriter, Presence, Scene};
+use crate::observation::{
+    FeatureLengths, LidarReadings, ObsLayout, ObservationWriter, Presence, Scene,
+};
 use crate::reward::{self, Reward};
 use crate::stats::{EpisodeAccumulator, EpisodeStats};
 
@@ -774,8 +776,20 @@ impl World {
     /// car frozen where it crashed (`vehicle.on_collision = "freeze"`), which stays in the world
     /// as an obstacle, seen by the others, and keeps being paid, but whose actions do nothing.
     pub fn observe(&mut self, obs: &mut [f32], shared: &mut [f32], active: &mut [u8]) {
+        // With a teammate mask the writer reads each whole scan past the neighbours it hears
+        // (a car inside an obstacle keeps its contact reading, and needs no scan).
+        let masking = self.params.lidar.masks_teammates();
+        let mut scans = vec![Vec::new(); if masking { self.vehicles.len() } else { 0 }];
         for i in 0..self.vehicles.len() {
-            if self.active[i] {
+            if !self.active[i] {
+                continue;
+            }
+            if masking {
+                self.lidar_nearest[i] = self.contact_reading(i);
+                if self.lidar_nearest[i].is_none() {
+                    scans[i] = self.scan(i);
+                }
+            } else {
                 self.lidar_nearest[i] = self.scan_nearest(i);
             }
         }
@@ -790,10 +804,18 @@ impl World {
             active: &self.active,
             destination: self.destination,
             leader,
-            lidar_nearest: &self.lidar_nearest,
+            lidar: if masking {
+                LidarReadings::PastHeardTeammates {
+                    lidar: &p.lidar,
+                    scans: &scans,
+                    readings: &mut self.lidar_nearest,
+                }
+            } else {
+                LidarReadings::Nearest(&self.lidar_nearest)
+            },
         };
         p.observations
-            .write(&scene, &mut self.rng, obs, shared, active);
+            .write(scene, &mut self.rng, obs, shared, active);
         for (presence, &frozen) in active.iter_mut().zip(&self.frozen) {
             if frozen {
                 *presence = Presence::Frozen as u8;
@@ -823,9 +845,6 @@ impl World {
         if p.lidar.rays() == 0 {
             return None;
         }
-        if p.lidar.masks_teammates() {
-            return self.scan_nearest_past_teammates(i);
-        }
         let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
         let mut nearest = Nearest::new(p.lidar.range());
         self.for_each_lidar_target(i, |t| match p.lidar.contact_ray(origin, heading, t) {
@@ -837,34 +856,18 @@ impl World {
         nearest.get(&p.lidar)
     }
 
-    /// Agent i's shortest return that is not on a teammate (`lidar.mask_teammates`), from its
-    /// whole scan as a deployed car's runtime takes it. Inside an obstacle, the contact reading
-    /// ([`Lidar::contact_ray`]).
-    fn scan_nearest_past_teammates(&self, i: usize) -> Option<NearestReturn> {
+    /// Agent i's contact reading when its centre is inside an obstacle ([`Lidar::contact_ray`]).
+    fn contact_reading(&self, i: usize) -> Option<NearestReturn> {
         let lidar = &self.params.lidar;
         let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
         let mut contact = None;
         self.obstacles.for_each_near(origin, lidar.range(), |c| {
             contact = contact.or_else(|| lidar.contact_ray(origin, heading, &Target::Circle(*c)));
         });
-        if let Some(ray) = contact {
-            return Some(NearestReturn {
-                distance: 0.0,
-                bearing: lidar.bearing(ray),
-            });
-        }
-        let (sin_h, cos_h) = heading.sin_cos();
-        let teammates: Vec<[f32; 2]> = (0..self.vehicles.len())
-            .filter(|&j| j != i && self.active[j])
-            .map(|j| {
-                let (dx, dy) = (
-                    self.centres[j][0] - origin[0],
-                    self.centres[j][1] - origin[1],
-                );
-                [dx * cos_h + dy * sin_h, dy * cos_h - dx * sin_h]
-            })
-            .collect();
-        lidar.nearest_in(&self.scan(i), &teammates)
+        contact.map(|ray| NearestReturn {
+            distance: 0.0,
+            bearing: lidar.bearing(ray),
+        })
     }
 
     /// Agent i's full scan: the distance of every ray (the range where nothing is hit).

@@ -292,21 +292,17 @@ fn a_lidar_that_masks_teammates_reads_the_obstacle_behind_them() {
     // Agent 1's 0.2 m box 0.6 m straight ahead of agent 0 (its face 0.5 m away, what the paper's
     // lidar reads), an obstacle of radius 0.2 whose centre is 1.2 m to agent 0's left (its
     // surface 1.0 m away); agents 2 and 3 alone far away, 0.5 m apart.
-    world
-        .place(
-            &[
-                v(0.0, 0.0, 0.0),
-                v(0.6, 0.0, 0.0),
-                v(-10.0, 10.0, 0.0),
-                v(-10.5, 10.0, 0.0),
-            ],
-            &[Circle {
-                centre: [0.0, 1.2],
-                radius: 0.2,
-            }],
-            [40.0, 0.0],
-        )
-        .unwrap();
+    let vehicles = [
+        v(0.0, 0.0, 0.0),
+        v(0.6, 0.0, 0.0),
+        v(-10.0, 10.0, 0.0),
+        v(-10.5, 10.0, 0.0),
+    ];
+    let obstacles = [Circle {
+        centre: [0.0, 1.2],
+        radius: 0.2,
+    }];
+    world.place(&vehicles, &obstacles, [40.0, 0.0]).unwrap();
     let b = observe(&mut world);
     let hit = world
         .lidar_nearest(0)
@@ -335,6 +331,18 @@ fn a_lidar_that_masks_teammates_reads_the_obstacle_behind_them() {
         row2[p.layout.lidar()],
         [2.0, 0.0, 0.0],
         "agent 2: nothing in range"
+    );
+
+    // A teammate not heard (every link dropped) is not masked: agent 0 reads agent 1's face.
+    let mut deaf = p.config().clone();
+    deaf.sensing.link_dropout = 1.0;
+    let mut world = World::new(params(deaf), 0, 1).unwrap();
+    world.place(&vehicles, &obstacles, [40.0, 0.0]).unwrap();
+    observe(&mut world);
+    let hit = world.lidar_nearest(0).unwrap();
+    assert!(
+        (hit.distance - 0.5).abs() < 1e-5 && hit.bearing.abs() < 1e-6,
+        "{hit:?}"
     );
 }
 
@@ -1288,6 +1296,18 @@ mod config_errors {
         ));
         assert!(
             e.contains("observation.team_destination") && e.contains("leader_follower"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_teammate_mask_in_the_leader_follower_task_is_refused() {
+        let e = error_of(&reward_table(
+            "",
+            &format!("{FOLLOWER}[lidar]\nmask_teammates = 0.05\n"),
+        ));
+        assert!(
+            e.contains("lidar.mask_teammates") && e.contains("leader-follower"),
             "{e}"
         );
     }
