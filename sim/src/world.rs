@@ -779,20 +779,29 @@ impl World {
         // With a teammate mask the writer reads each whole scan past the neighbours it hears
         // (a car inside an obstacle keeps its contact reading, and needs no scan).
         let masking = self.params.lidar.masks_teammates();
-        let mut scans = vec![Vec::new(); if masking { self.vehicles.len() } else { 0 }];
-        for i in 0..self.vehicles.len() {
-            if !self.active[i] {
-                continue;
-            }
-            if masking {
-                self.lidar_nearest[i] = self.contact_reading(i);
-                if self.lidar_nearest[i].is_none() {
-                    scans[i] = self.scan(i);
-                }
-            } else {
-                self.lidar_nearest[i] = self.scan_nearest(i);
-            }
-        }
+        let n = self.vehicles.len();
+        let acting = |i: usize| self.active[i];
+        let readings: Vec<Option<NearestReturn>> = (0..n)
+            .map(|i| match (acting(i), masking) {
+                (false, _) => None,
+                (true, true) => self.contact_reading(i),
+                (true, false) => self.scan_nearest(i),
+            })
+            .collect();
+        let scans: Vec<Vec<f32>> = if masking {
+            (0..n)
+                .map(|i| {
+                    if acting(i) && readings[i].is_none() {
+                        self.scan(i)
+                    } else {
+                        Vec::new()
+                    }
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        self.lidar_nearest.copy_from_slice(&readings);
         let p = &*self.params;
         let leader = self.leader.as_ref().map(|l| {
             let at = l.at(self.t, p.kinematics.dt, p.config.scenario.leader_speed);
