@@ -126,12 +126,14 @@ impl Lidar {
     /// observation and a deployed car's runtime both take it from here.
     pub fn nearest_in(&self, scan: &[f32], teammates: &[[f32; 2]]) -> Option<NearestReturn> {
         debug_assert_eq!(scan.len(), self.rays());
+        // Squared distances: no root per ray and teammate.
         let on_teammate = |ray: usize, d: f32| {
             self.teammate_mask_radius.is_some_and(|radius| {
                 let [c, s] = self.directions[ray];
-                teammates
-                    .iter()
-                    .any(|t| length(d * c - t[0], d * s - t[1]) < radius)
+                teammates.iter().any(|t| {
+                    let (dx, dy) = (d * c - t[0], d * s - t[1]);
+                    dx * dx + dy * dy < radius * radius
+                })
             })
         };
         let mut nearest = Nearest::new(self.range);

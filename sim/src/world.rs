@@ -191,6 +191,8 @@ pub struct World {
     last_actions: Vec<u32>,
     commands: Vec<[f32; 2]>,
     lidar_nearest: Vec<Option<NearestReturn>>,
+    /// Each agent's whole scan, kept between steps (`lidar.mask_teammates` only).
+    lidar_scans: Vec<Vec<f32>>,
     formation_error: f64,
     formation_scale: f64,
     next_scheduled: usize,
@@ -231,6 +233,7 @@ impl World {
             last_actions: vec![0; n],
             commands: vec![[0.0; 2]; n],
             lidar_nearest: vec![None; n],
+            lidar_scans: Vec::new(),
             formation_error: 0.0,
             formation_scale: 1.0,
             next_scheduled: 0,
@@ -779,29 +782,24 @@ impl World {
         // With a teammate mask the writer reads each whole scan past the neighbours it hears
         // (a car inside an obstacle keeps its contact reading, and needs no scan).
         let masking = self.params.lidar.masks_teammates();
-        let n = self.vehicles.len();
-        let acting = |i: usize| self.active[i];
-        let readings: Vec<Option<NearestReturn>> = (0..n)
-            .map(|i| match (acting(i), masking) {
-                (false, _) => None,
-                (true, true) => self.contact_reading(i),
-                (true, false) => self.scan_nearest(i),
-            })
-            .collect();
-        let scans: Vec<Vec<f32>> = if masking {
-            (0..n)
-                .map(|i| {
-                    if acting(i) && readings[i].is_none() {
-                        self.scan(i)
-                    } else {
-                        Vec::new()
-                    }
-                })
-                .collect()
-        } else {
-            Vec::new()
-        };
-        self.lidar_nearest.copy_from_slice(&readings);
+        for i in 0..self.vehicles.len() {
+            if self.active[i] {
+                self.lidar_nearest[i] = if masking {
+                    self.contact_reading(i)
+                } else {
+                    self.scan_nearest(i)
+                };
+            }
+        }
+        let mut scans = std::mem::take(&mut self.lidar_scans);
+        if masking {
+            scans.resize_with(self.vehicles.len(), Vec::new);
+            for (i, scan) in scans.iter_mut().enumerate() {
+                if self.active[i] && self.lidar_nearest[i].is_none() {
+                    self.scan_into(i, scan);
+                }
+            }
+        }
         let p = &*self.params;
         let leader = self.leader.as_ref().map(|l| {
             let at = l.at(self.t, p.kinematics.dt, p.config.scenario.leader_speed);
@@ -825,6 +823,7 @@ impl World {
         };
         p.observations
             .write(scene, &mut self.rng, obs, shared, active);
+        self.lidar_scans = scans;
         for (presence, &frozen) in active.iter_mut().zip(&self.frozen) {
             if frozen {
                 *presence = Presence::Frozen as u8;
@@ -881,15 +880,22 @@ impl World {
 
     /// Agent i's full scan: the distance of every ray (the range where nothing is hit).
     pub fn scan(&self, i: usize) -> Vec<f32> {
+        let mut ranges = Vec::new();
+        self.scan_into(i, &mut ranges);
+        ranges
+    }
+
+    /// [`World::scan`] into `ranges`, reusing its buffer.
+    fn scan_into(&self, i: usize, ranges: &mut Vec<f32>) {
         let p = &*self.params;
-        let mut ranges = vec![p.lidar.range(); p.lidar.rays()];
+        ranges.clear();
+        ranges.resize(p.lidar.rays(), p.lidar.range());
         let (origin, heading) = (self.centres[i], self.vehicles[i].theta);
         self.for_each_lidar_target(i, |t| {
             p.lidar.cast(origin, heading, t, &mut |ray, d| {
                 ranges[ray] = ranges[ray].min(d)
             })
         });
-        ranges
     }
 
     /// The statistics of the episode so far (complete once a step returned an end).
