@@ -4,9 +4,9 @@
 //! Each decision, for every active agent and with the world's global information:
 //!
 //! 1. **Avoid** when the gap between the agent's bounding circle and the nearest obstacle or
-//!    other agent is under [`Thresholds::avoid_gap`]. The reference path is the streamline, from
-//!    the agent, of the potential flow around that one circle (inflated by the agent's radius and
-//!    [`Thresholds::clearance`]) in a uniform stream toward where the agent was going (after Wang
+//!    other agent is under [`Thresholds::avoid_within_s`] of travel at v_max. The reference path
+//!    is the streamline, from the agent, of the potential flow around that one circle (inflated
+//!    by the agent's radius and [`Thresholds::clearance_s`] of travel at v_max) in a uniform stream toward where the agent was going (after Wang
 //!    et al. 2014, the paper's stream-based planner). With the stream along the x axis of the
 //!    circle's frame and ζ the position in that frame, the complex velocity is
 //!    W(ζ) = 1 − a²/ζ² + iΓ/ζ (u − iv = W): the cylinder of radius a is a streamline, and the
@@ -31,11 +31,15 @@ use sim::kinematics::length;
 /// The priority scheme's thresholds (module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Thresholds {
-    /// Avoidance takes over below this gap to the nearest circle, m. (default 0.8: 0.8 s at the
-    /// MPE v_max, our choice.)
-    pub avoid_gap: f32,
-    /// Extra radius around an obstacle the streamlines keep, m. (default 0.25, our choice.)
-    pub clearance: f32,
+    /// Avoidance takes over below the gap to the nearest circle that v_max covers in this
+    /// time, s. (default 0.8: 0.8 m in MPE, 0.29 m for MVE's cars, under the 0.49 m between
+    /// two cars of the 0.8 m triangle; our choice. Distances as times at v_max, so that one
+    /// value serves every vehicle: in metres, the particle world's 0.8 m held the cars in
+    /// avoidance of each other for good.)
+    pub avoid_within_s: f32,
+    /// Extra radius around an obstacle the streamlines keep, as the time v_max covers it, s.
+    /// (default 0.25: 0.25 m in MPE; our choice.)
+    pub clearance_s: f32,
     /// Circulation of the flow, in units of the inflated radius. (default 1: the far side
     /// flows 3× and the near side 1× the stream speed at the circle; our choice.)
     pub circulation: f32,
@@ -53,8 +57,8 @@ pub struct Thresholds {
 impl Default for Thresholds {
     fn default() -> Self {
         Thresholds {
-            avoid_gap: 0.8,
-            clearance: 0.25,
+            avoid_within_s: 0.8,
+            clearance_s: 0.25,
             circulation: 1.0,
             formed: 0.02,
             unformed: 0.05,
@@ -123,7 +127,8 @@ impl Guidance {
         let heading = unit([goal[0] - c[0] as f32, goal[1] - c[1] as f32]);
         let params = world.params();
         let dt = params.kinematics.dt;
-        let speed = th.cruise * params.kinematics.v_max;
+        let v_max = params.kinematics.v_max;
+        let speed = th.cruise * v_max;
         for (k, &i) in agents.iter().enumerate() {
             let slot = [fit.slots[k][0] as f32, fit.slots[k][1] as f32];
             // Form: the slot, held; navigate: the slot moving toward the destination.
@@ -137,10 +142,10 @@ impl Guidance {
                     [slot[0] + s * heading[0], slot[1] + s * heading[1]]
                 })
                 .collect();
-            let hazard = nearest_hazard(world, i, th.clearance);
+            let hazard = nearest_hazard(world, i, th.clearance_s * v_max);
             let hazard_gap = hazard.map_or(f32::INFINITY, |h| h.gap);
             // Avoid: the streamline from the agent, toward where it was going.
-            if let Some(h) = hazard.filter(|h| h.gap < th.avoid_gap) {
+            if let Some(h) = hazard.filter(|h| h.gap < th.avoid_within_s * v_max) {
                 let me = world.centre(i);
                 let aim = points.last().copied().unwrap_or(goal);
                 let mut stream = unit([aim[0] - me[0], aim[1] - me[1]]);
@@ -234,6 +239,48 @@ mod tests {
             centre: [0.0, 0.0],
             radius: 1.0,
             gap: 0.0,
+        }
+    }
+
+    /// Three cars of MVE (v_max 0.361 m/s) formed in their 0.8 m triangle, nothing else in the
+    /// room: the 0.49 m between two cars is no hazard at the cars' speed, so every car's
+    /// reference is its slot moving toward the destination, not a streamline around a
+    /// teammate (with the particle world's 0.8 m, the cars avoided each other for good).
+    #[test]
+    fn a_formed_car_team_navigates_rather_than_avoiding_its_members() {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../configs/mve-3-triangle.toml"
+        ))
+        .unwrap();
+        let config = sim::SimConfig::from_toml_str(&text, "mve").unwrap();
+        let params = std::sync::Arc::new(sim::WorldParams::new(config).unwrap());
+        let (dt, v_max) = (params.kinematics.dt, params.kinematics.v_max);
+        let mut world = World::new(params, 0, 3).unwrap();
+        let circumradius = 0.8 / 3f32.sqrt();
+        let cars: Vec<_> = [90f32, 210.0, 330.0]
+            .iter()
+            .map(|a| sim::kinematics::VehicleState {
+                x: circumradius * a.to_radians().cos(),
+                y: circumradius * a.to_radians().sin(),
+                ..Default::default()
+            })
+            .collect();
+        world.place(&cars, &[], [4.5, 0.0]).unwrap();
+        let mut guidance = Guidance::new(Thresholds::default());
+        let plans = guidance.plan(&world, 3);
+        let step = Thresholds::default().cruise * v_max * dt;
+        for (i, plan) in plans.iter().enumerate() {
+            let plan = plan.as_ref().unwrap();
+            assert!((plan.hazard_gap - 0.49).abs() < 0.01, "car {i}: {}", plan.hazard_gap);
+            let me = world.centre(i);
+            for (k, p) in plan.points.iter().enumerate() {
+                let ahead = (k + 1) as f32 * step;
+                assert!(
+                    (p[0] - me[0] - ahead).abs() < 1e-3 && (p[1] - me[1]).abs() < 1e-3,
+                    "car {i}, step {k}: {p:?} from {me:?}"
+                );
+            }
         }
     }
 
