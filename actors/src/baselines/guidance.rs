@@ -272,7 +272,11 @@ mod tests {
         let step = Thresholds::default().cruise * v_max * dt;
         for (i, plan) in plans.iter().enumerate() {
             let plan = plan.as_ref().unwrap();
-            assert!((plan.hazard_gap - 0.49).abs() < 0.01, "car {i}: {}", plan.hazard_gap);
+            assert!(
+                (plan.hazard_gap - 0.49).abs() < 0.01,
+                "car {i}: {}",
+                plan.hazard_gap
+            );
             let me = world.centre(i);
             for (k, p) in plan.points.iter().enumerate() {
                 let ahead = (k + 1) as f32 * step;
