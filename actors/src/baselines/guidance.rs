@@ -6,8 +6,9 @@
 //! 1. **Avoid** when the gap between the agent's bounding circle and the nearest obstacle or
 //!    other agent is under [`Thresholds::avoid_within_s`] of travel at v_max. The reference path
 //!    is the streamline, from the agent, of the potential flow around that one circle (inflated
-//!    by the agent's radius and [`Thresholds::clearance_s`] of travel at v_max) in a uniform stream toward where the agent was going (after Wang
-//!    et al. 2014, the paper's stream-based planner). With the stream along the x axis of the
+//!    by the agent's radius and [`Thresholds::clearance_s`] of travel at v_max) in a uniform
+//!    stream toward where the agent was going (after Wang et al. 2014, the paper's stream-based
+//!    planner). With the stream along the x axis of the
 //!    circle's frame and ζ the position in that frame, the complex velocity is
 //!    W(ζ) = 1 − a²/ζ² + iΓ/ζ (u − iv = W): the cylinder of radius a is a streamline, and the
 //!    circulation Γ = ±[`Thresholds::circulation`]·a, signed by the side the agent is on, moves
