@@ -131,8 +131,9 @@ pub struct LidarConfig {
     /// circle around the centre the agent observes in its neighbour slot — so that the shortest
     /// return is the nearest thing that is not a teammate ([`crate::lidar::Lidar::nearest_in`];
     /// a deployed car's runtime masks the scan it is sent the same way, with the neighbours it is
-    /// sent). A neighbour not heard (link dropout) is not masked. (default: none — the paper's lidar, which "can not distinguish whether the
-    /// detected object is an agent or an obstacle", §II-B.)
+    /// sent). A neighbour not heard (link dropout) is not masked. (default: none — the paper's
+    /// lidar, which "can not distinguish whether the detected object is an agent or an
+    /// obstacle", §II-B.)
     pub mask_teammates: Option<f32>,
 }
 

@@ -130,6 +130,7 @@ impl Guidance {
         let dt = params.kinematics.dt;
         let v_max = params.kinematics.v_max;
         let speed = th.cruise * v_max;
+        let (avoid_gap, clearance) = (th.avoid_within_s * v_max, th.clearance_s * v_max);
         for (k, &i) in agents.iter().enumerate() {
             let slot = [fit.slots[k][0] as f32, fit.slots[k][1] as f32];
             // Form: the slot, held; navigate: the slot moving toward the destination.
@@ -143,10 +144,10 @@ impl Guidance {
                     [slot[0] + s * heading[0], slot[1] + s * heading[1]]
                 })
                 .collect();
-            let hazard = nearest_hazard(world, i, th.clearance_s * v_max);
+            let hazard = nearest_hazard(world, i, clearance);
             let hazard_gap = hazard.map_or(f32::INFINITY, |h| h.gap);
             // Avoid: the streamline from the agent, toward where it was going.
-            if let Some(h) = hazard.filter(|h| h.gap < th.avoid_within_s * v_max) {
+            if let Some(h) = hazard.filter(|h| h.gap < avoid_gap) {
                 let me = world.centre(i);
                 let aim = points.last().copied().unwrap_or(goal);
                 let mut stream = unit([aim[0] - me[0], aim[1] - me[1]]);
