@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # The paper's baseline comparison (§IV-C.2, Fig. 4): the MAPPO formation policy against MPC,
 # fuzzy control and the RL leader-follower, 4 agents, square of side 4 m, level 3, on the same
-# seeded episodes. Writes the Markdown table into docs/RESULTS.md (between the
-# `baselines:begin` and `baselines:end` markers) and the figure of E/G and navigation reward
-# against the step to docs/images/results/baselines.png.
+# seeded episodes, then the two learned controllers again acting on their distributions' mean
+# command through the error diffusion that MPC and fuzzy act through (`--act dither`). Writes
+# the two Markdown tables into docs/RESULTS.md (between the `baselines:begin` and
+# `baselines:end` markers) and the figure of E/G and navigation reward against the step (the
+# four as they sample) to docs/images/results/baselines.png.
 #
 #   EPISODES=100 SEED=5000 scripts/compare-baselines.sh
 #
@@ -40,11 +42,16 @@ common=(--agents 4 --level 3 --episodes "$episodes" --seed "$seed")
 "$relform" eval "${controllers[@]}" "${common[@]}" --json --markdown "$out/table.md" \
   --plot "$figure" > "$out/summary.jsonl"
 cat "$out/table.md"
+"$relform" eval --controller "policy:$policy" --controller "leader-follower:$leader_follower" \
+  "${common[@]}" --act dither --json --markdown "$out/table-dither.md" > "$out/summary-dither.jsonl"
+cat "$out/table-dither.md"
 
-# The table replaces what stands between the markers in docs/RESULTS.md.
+# The tables replace what stands between the markers in docs/RESULTS.md.
 {
   printf '%s\n\n' '<!-- baselines:begin (scripts/compare-baselines.sh writes this block) -->'
   cat "$out/table.md"
+  printf '\nThe learned controllers dithered (`--act dither`), on the same episodes:\n\n'
+  cat "$out/table-dither.md"
   printf '\nCommand: `EPISODES=%s SEED=%s scripts/compare-baselines.sh` (commit %s).\n\n' \
     "$episodes" "$seed" "$(git rev-parse --short HEAD)"
   printf '%s\n' '<!-- baselines:end -->'

@@ -36,7 +36,7 @@ use sim::lidar::Lidar;
 use sim::{ObsLayout, SimConfig, World};
 
 use crate::policy::ActorCritic;
-use crate::policy_controller::RecurrentPolicy;
+use crate::policy_controller::{Acting, RecurrentPolicy};
 
 /// A range and bearing, m and rad; in a message always an object `{"range": …, "bearing": …}`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -178,14 +178,14 @@ pub struct VehicleRuntime {
 
 impl VehicleRuntime {
     /// The runtime of slot `agent` for `net`, trained in scenario `config`; `period_s` defaults
-    /// to the scenario's decision period; `sample_seed` samples actions as `relform eval --seed`
-    /// does for that slot, `None` takes the most probable.
+    /// to the scenario's decision period; `acting` as `relform eval --act` (sampling with the
+    /// seed `relform eval --seed` gives draws the same as that slot's there).
     pub fn new(
         net: ActorCritic,
         config: &SimConfig,
         agent: usize,
         period_s: Option<f64>,
-        sample_seed: Option<u64>,
+        acting: Acting,
     ) -> Result<Self, DriveError> {
         let layout = ObsLayout::of(config);
         if agent >= layout.slots() {
@@ -205,7 +205,7 @@ impl VehicleRuntime {
             return Err(DriveError::Period(period_s));
         }
         Ok(VehicleRuntime {
-            policy: RecurrentPolicy::new(net, sample_seed)?,
+            policy: RecurrentPolicy::new(net, acting, &config.vehicle.actions)?,
             agent,
             lidar: Lidar::of(config),
             actions: ActionTable::new(&config.vehicle),
@@ -520,7 +520,7 @@ mod tests {
         let config = SimConfig::default();
         let params = sim::WorldParams::new(config.clone()).unwrap();
         let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
-        let mut runtime = VehicleRuntime::new(net, &config, 1, None, Some(1)).unwrap();
+        let mut runtime = VehicleRuntime::new(net, &config, 1, None, Acting::Sample(1)).unwrap();
         let (mut out, mut err) = (Vec::new(), Vec::new());
         run_lines(&mut runtime, input, &mut out, &mut err).unwrap();
         let commands = String::from_utf8(out)
@@ -623,7 +623,7 @@ mod tests {
         let mut runtimes: Vec<VehicleRuntime> = (0..4)
             .map(|i| {
                 let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
-                VehicleRuntime::new(net, config, i, None, Some(1)).unwrap()
+                VehicleRuntime::new(net, config, i, None, Acting::Sample(1)).unwrap()
             })
             .collect();
         let mut world = World::new(Arc::clone(&params), 4, 12).unwrap();
@@ -676,7 +676,7 @@ mod tests {
         let (mut indexed_world, mut packed_world) = (world_of(&by_index), world_of(&packed));
         let params = Arc::clone(packed_world.params());
         let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
-        let mut runtime = VehicleRuntime::new(net, &packed, 0, None, Some(1)).unwrap();
+        let mut runtime = VehicleRuntime::new(net, &packed, 0, None, Acting::Sample(1)).unwrap();
         let (mut indexed, mut packed_obs) = (
             ObservationBuffers::for_world(&indexed_world),
             ObservationBuffers::for_world(&packed_world),

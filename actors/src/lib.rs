@@ -15,5 +15,5 @@ mod random;
 pub mod rollout;
 
 pub use error::{Error, Result};
-pub use policy_controller::{PolicyController, slot_seed};
+pub use policy_controller::{Acting, PolicyController, slot_seed};
 pub use random::RandomController;

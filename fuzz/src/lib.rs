@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
+use actors::Acting;
 use actors::drive::{self, VehicleRuntime};
 use learner::run::checkpoint::Checkpoint;
 use learner::run::config::{RunConfig, TrainFile};
@@ -176,7 +177,7 @@ pub fn drive_lines(data: &[u8]) {
     let ckpt = car_policy();
     let net = ckpt.network().expect("the shipped car policy builds");
     let mut runtime =
-        VehicleRuntime::new(net, &ckpt.config.sim, 0, None, Some(7)).expect("vehicle 0 of 3");
+        VehicleRuntime::new(net, &ckpt.config.sim, 0, None, Acting::Sample(7)).expect("vehicle 0 of 3");
     drive::run_lines(&mut runtime, data, std::io::sink(), std::io::sink())
         .expect("reading from memory and writing to a sink cannot fail");
 }

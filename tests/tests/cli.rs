@@ -455,6 +455,44 @@ mod eval {
         assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
         std::fs::remove_dir_all(&dir).ok();
     }
+
+    /// `--act dither` drives the learned controllers on their distributions' mean command: the
+    /// policy forms as it does sampled, on other actions, and the report names how each
+    /// controller acted (MPC computes its own actions).
+    #[test]
+    fn a_dithered_policy_forms_and_the_report_says_it_was_dithered() {
+        let dir = scratch("dither");
+        let eval = |act: &str| {
+            let out = relform()
+                .args(["eval", "--config"])
+                .arg(short_scenario(&dir))
+                .arg("--controller")
+                .arg(format!(
+                    "policy:{}",
+                    repo("models/mpe-4-square.safetensors").display()
+                ))
+                .args(["--controller", "mpc", "--episodes", "2", "--seed", "23"])
+                .args(["--act", act, "--json"])
+                .output()
+                .unwrap();
+            json_lines(&out)
+        };
+        let dithered = eval("dither");
+        let (policy, mpc) = (&dithered[0], &dithered[1]);
+        assert_eq!(policy["act"], "dither");
+        assert_eq!(policy["label"], "policy:mpe-4-square (dither)");
+        assert!(mpc["act"].is_null() && mpc["label"] == "mpc", "{mpc}");
+        let sampled = &eval("sample")[0];
+        assert_eq!(sampled["label"], "policy:mpe-4-square");
+        for summary in [policy, sampled] {
+            let error = summary["final_formation_error_normalized"]
+                .as_f64()
+                .unwrap();
+            assert!(error < 0.05, "{summary}");
+        }
+        assert_ne!(policy["mean_return"], sampled["mean_return"]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
 
 /// Values that would panic, hang or write a useless run are refused by name, before anything is

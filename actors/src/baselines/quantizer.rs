@@ -27,7 +27,15 @@ impl Quantizer {
         if self.residue.len() != world.agents() {
             self.reset(world.agents());
         }
-        let rows = &world.params().config().vehicle.actions;
+        self.choose(&world.params().config().vehicle.actions, i, command)
+    }
+
+    /// [`Quantizer::action`] on the action table `rows` (fractions of the limits) for slot `i`
+    /// of the slots last [`reset`](Quantizer::reset); a slot past them is added.
+    pub fn choose(&mut self, rows: &[[f32; 2]], i: usize, command: [f32; 2]) -> u32 {
+        if i >= self.residue.len() {
+            self.residue.resize(i + 1, [0.0; 2]);
+        }
         let r = &mut self.residue[i];
         let want = [command[0] + r[0], command[1] + r[1]];
         let (best, row) = rows

@@ -3,7 +3,9 @@
 use clap::Args;
 use std::path::PathBuf;
 
-use crate::run::evaluate::{ControllerSpec, DEFAULT_MODEL, Evaluation, Experiment, evaluate};
+use crate::run::evaluate::{
+    ActMode, ControllerSpec, DEFAULT_MODEL, Evaluation, Experiment, evaluate,
+};
 
 /// Options of `relform eval`.
 #[derive(Args, Debug, Clone)]
@@ -34,9 +36,11 @@ pub struct EvalArgs {
     /// Episode k uses seed + k.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// Take the most probable action instead of sampling from the policy (seeded).
-    #[arg(long)]
-    pub greedy: bool,
+    /// How a policy acts on its distribution over the actions: `sample` (seeded, as in
+    /// training), `greedy` (the most probable) or `dither` (the distribution's mean command
+    /// through the baselines' error diffusion).
+    #[arg(long, value_enum, default_value_t = ActMode::Sample)]
+    pub act: ActMode,
     /// One JSON object per controller instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -66,7 +70,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         level: args.level,
         episodes: args.episodes,
         seed: args.seed,
-        greedy: args.greedy,
+        act: args.act,
         json: args.json,
         markdown: args.markdown,
         plot: args.plot,

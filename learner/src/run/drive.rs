@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::Arc;
 
+use actors::Acting;
 use actors::drive::{self, Message, VehicleRuntime};
 use sim::config::Task;
 use sim::controller::ObservationBuffers;
@@ -30,8 +31,8 @@ pub struct Drive {
     /// Seconds between decisions, on the messages' `time` (default: the training scenario's
     /// decision period).
     pub period_s: Option<f64>,
-    /// Seed of the action sampling; `None` takes the most probable action.
-    pub sampling_seed: Option<u64>,
+    /// How the policy acts (`relform eval --act`, with its seed).
+    pub acting: Acting,
     /// Datagrams on this UDP address instead of stdin and stdout.
     pub udp: Option<String>,
 }
@@ -52,7 +53,7 @@ pub fn drive(args: &Drive) -> anyhow::Result<()> {
         &ckpt.config.sim,
         args.agent,
         args.period_s,
-        args.sampling_seed,
+        args.acting,
     )?;
     match &args.udp {
         Some(address) => {

@@ -37,8 +37,8 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
 
-use actors::PolicyController;
 use actors::baselines::{FuzzyController, MpcController};
+use actors::{Acting, PolicyController};
 use sim::config::Task;
 use sim::render::{GifRecorder, save_frame};
 use sim::trace::TraceWriter;
@@ -64,6 +64,32 @@ pub enum Experiment {
     Standard,
     /// Formation adaptation: disconnections during the episode, recovery measured.
     Adaptation,
+}
+
+/// How a trained policy's action distribution becomes the action taken (`--act`;
+/// actors::Acting, whose docs say why sampling is the default).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActMode {
+    /// Draw the action, seeded (`--seed`), as in training.
+    #[default]
+    Sample,
+    /// The most probable action.
+    Greedy,
+    /// The distribution's mean (speed, turn) command through the error diffusion the MPC and
+    /// fuzzy baselines act through: the mix the policy asks for without the draws' noise.
+    Dither,
+}
+
+impl ActMode {
+    /// The acting of a run seeded `seed`.
+    pub fn with_seed(self, seed: u64) -> Acting {
+        match self {
+            ActMode::Sample => Acting::Sample(seed),
+            ActMode::Greedy => Acting::Greedy,
+            ActMode::Dither => Acting::Dither,
+        }
+    }
 }
 
 /// A controller named on the command line.
@@ -151,8 +177,25 @@ impl ControllerSpec {
 /// A controller ready to run, with the world it runs in.
 struct Prepared {
     spec: ControllerSpec,
+    /// How a learned controller acts (`None`: MPC and fuzzy, which compute their actions).
+    act: Option<ActMode>,
     pub world: World,
     pub controller: Box<dyn Controller>,
+}
+
+impl Prepared {
+    /// The spec's label, with the acting where a learned controller does not sample
+    /// (`policy:mpe-4-square (dither)`).
+    fn label(&self) -> String {
+        match self.act {
+            Some(act) if act != ActMode::Sample => {
+                let name = clap::ValueEnum::to_possible_value(&act)
+                    .expect("every mode is a possible value");
+                format!("{} ({})", self.spec.label(), name.get_name())
+            }
+            _ => self.spec.label(),
+        }
+    }
 }
 
 /// Each controller's checkpoint, loaded once (`None` for the baselines).
@@ -208,7 +251,7 @@ fn prepare(
     checkpoint: Option<Checkpoint>,
     scenario: &SimConfig,
     seed: u64,
-    greedy: bool,
+    act: ActMode,
 ) -> anyhow::Result<Prepared> {
     let mut sim = scenario.clone();
     sim.scenario.task = spec.task();
@@ -252,13 +295,18 @@ fn prepare(
                     )
                 })?;
             let net = ckpt.network()?;
-            Box::new(PolicyController::new(net, (!greedy).then_some(seed))?)
+            Box::new(PolicyController::new(
+                net,
+                act.with_seed(seed),
+                &sim.vehicle.actions,
+            )?)
         }
     };
     let level = sim.scenario.level;
     let world = World::new(Arc::new(WorldParams::new(sim)?), level, seed)?;
     Ok(Prepared {
         spec: spec.clone(),
+        act: spec.checkpoint().map(|_| act),
         world,
         controller,
     })
@@ -404,6 +452,8 @@ pub struct EvalSummary {
     pub controller: String,
     /// Its short name in tables and figures.
     pub label: String,
+    /// How a learned controller acted (`sample`, `greedy`, `dither`); `null` for MPC and fuzzy.
+    pub act: Option<ActMode>,
     pub agents: usize,
     pub level: usize,
     pub seed: u64,
@@ -435,7 +485,8 @@ pub struct EvalSummary {
 }
 
 impl EvalSummary {
-    fn of(spec: &ControllerSpec, world: &World, seed: u64, all: &[EpisodeRecord]) -> Self {
+    fn of(p: &Prepared, seed: u64, all: &[EpisodeRecord]) -> Self {
+        let world = &p.world;
         let n = all.len().max(1) as f64;
         let mean =
             |f: &dyn Fn(&EpisodeStats) -> f64| all.iter().map(|r| f(&r.stats)).sum::<f64>() / n;
@@ -457,8 +508,9 @@ impl EvalSummary {
             .map(|r| r.stats.length as f64 * dt)
             .collect();
         EvalSummary {
-            controller: spec.to_string(),
-            label: spec.label(),
+            controller: p.spec.to_string(),
+            label: p.label(),
+            act: p.act,
             agents: world.agents(),
             level: world.level(),
             seed,
@@ -496,8 +548,8 @@ pub struct Evaluation {
     pub episodes: usize,
     /// Episode k uses seed + k.
     pub seed: u64,
-    /// The most probable action instead of sampling from the policy (seeded).
-    pub greedy: bool,
+    /// How the policies act.
+    pub act: ActMode,
     /// One JSON object per controller on stdout instead of tables.
     pub json: bool,
     /// Also write the Markdown table to this file.
@@ -517,7 +569,7 @@ pub struct Rendering {
     pub level: Option<usize>,
     /// The episode's seed.
     pub seed: u64,
-    pub greedy: bool,
+    pub act: ActMode,
     /// The GIF to write.
     pub output: PathBuf,
     /// Also a single frame (SVG or PNG by extension) of the episode's last step.
@@ -551,7 +603,7 @@ pub fn evaluate(args: &Evaluation) -> anyhow::Result<()> {
     let mut prepared: Vec<Prepared> = specs
         .iter()
         .zip(checkpoints)
-        .map(|(spec, ckpt)| prepare(spec, ckpt, &scenario, args.seed, args.greedy))
+        .map(|(spec, ckpt)| prepare(spec, ckpt, &scenario, args.seed, args.act))
         .collect::<anyhow::Result<_>>()?;
     let mut trace = match (&args.trace, prepared.len()) {
         (None, _) => None,
@@ -564,19 +616,19 @@ pub fn evaluate(args: &Evaluation) -> anyhow::Result<()> {
             .map(|k| record_episode(p, args.seed + k, trace.as_mut()))
             .collect::<anyhow::Result<_>>()?;
         curves.push(ComparisonCurves {
-            name: p.spec.label(),
+            name: p.label(),
             formation_error: mean_by_step(records.iter().map(|r| &r.formation_error[..])),
             progress: mean_by_step(records.iter().map(|r| &r.progress[..])),
         });
         if args.experiment == Experiment::Adaptation {
-            let summary = AdaptationSummary::of(&p.spec, &records);
+            let summary = AdaptationSummary::of(p, &records);
             if args.json {
                 println!("{}", serde_json::to_string(&summary)?);
             }
             adaptations.push(summary);
             continue;
         }
-        let summary = EvalSummary::of(&p.spec, &p.world, args.seed, &records);
+        let summary = EvalSummary::of(p, args.seed, &records);
         if args.json {
             println!("{}", serde_json::to_string(&summary)?);
         }
@@ -619,6 +671,8 @@ pub fn evaluate(args: &Evaluation) -> anyhow::Result<()> {
 pub struct AdaptationSummary {
     pub controller: String,
     pub label: String,
+    /// As [`EvalSummary::act`].
+    pub act: Option<ActMode>,
     pub episodes: usize,
     /// Disconnections over all episodes.
     pub events: usize,
@@ -672,7 +726,7 @@ fn recovery_figures(events: &[Recovery]) -> (f64, f64, f64) {
 }
 
 impl AdaptationSummary {
-    fn of(spec: &ControllerSpec, records: &[EpisodeRecord]) -> Self {
+    fn of(p: &Prepared, records: &[EpisodeRecord]) -> Self {
         let events: Vec<Recovery> = records.iter().flat_map(|r| r.recoveries()).collect();
         let (rate, mean, p95) = recovery_figures(&events);
         let n = records.len().max(1) as f64;
@@ -699,8 +753,9 @@ impl AdaptationSummary {
             })
             .collect();
         AdaptationSummary {
-            controller: spec.to_string(),
-            label: spec.label(),
+            controller: p.spec.to_string(),
+            label: p.label(),
+            act: p.act,
             episodes: records.len(),
             events: events.len(),
             recovered_within_60_rate: rate,
@@ -907,7 +962,7 @@ pub fn render(args: &Rendering) -> anyhow::Result<()> {
         checkpoints.pop().flatten(),
         &scenario,
         args.seed,
-        args.greedy,
+        args.act,
     )?;
     let world = &mut prepared.world;
     world.reset(args.seed);
