@@ -12,9 +12,11 @@
 //!   and (d) the policy performs at this level: over the last `window` iterations the mean
 //!   share of episodes that kept their clearance (no body within `sim`'s `reward.margins` plus
 //!   `reward.clearance`: the collision-free rate where the clearance is 0) is at least
-//!   `min_collision_free_rate` and the mean second-half E/G at most `max_formation_error`.
+//!   `min_collision_free_rate`, the mean second-half E/G at most `max_formation_error` and the
+//!   mean progress toward the destination at least `min_progress` of the top speed v_max.
 //!   Without (d) a flat return counts as mastery even when the team collides or never forms,
-//!   and the levels rise at about the minimum steps per level.
+//!   and the levels rise at about the minimum steps per level; without its progress, a formed
+//!   team standing still (which keeps its clearance and its shape) would.
 //! - **Fixed**: a schedule `level:steps,...`, for scripted sweeps; the last level stays.
 
 use serde::{Deserialize, Serialize};
@@ -49,6 +51,11 @@ pub struct EscalationRule {
     /// (default 0.05: the project's level-3 bar, and the E/G under which a formation counts as
     /// converged in evaluation.)
     pub max_formation_error: f64,
+    /// Mean progress toward the destination over the last window's episodes at a level, as a
+    /// share of the top speed v_max, before it may be left. (default 0.25: a team driving at a
+    /// quarter of its top speed, a third of what the default recipe learns at level 0 —
+    /// enough to tell a team that navigates from one that stands formed.)
+    pub min_progress: f64,
 }
 
 impl Default for EscalationRule {
@@ -60,6 +67,7 @@ impl Default for EscalationRule {
             max_level: MAX_LEVEL,
             min_collision_free_rate: 0.9,
             max_formation_error: 0.05,
+            min_progress: 0.25,
         }
     }
 }
@@ -138,6 +146,13 @@ impl CurriculumPlan {
                         "must be in [0, 1]",
                     ));
                 }
+                if !(0.0..=1.0).contains(&r.min_progress) {
+                    return Err(ConfigError::out_of_range(
+                        "curriculum.adaptive.min_progress",
+                        r.min_progress,
+                        "must be in [0, 1] (a share of the top speed)",
+                    ));
+                }
                 if r.max_formation_error.is_nan() || r.max_formation_error < 0.0 {
                     return Err(ConfigError::out_of_range(
                         "curriculum.adaptive.max_formation_error",
@@ -200,6 +215,15 @@ pub struct LevelFigures {
     pub clearance_kept_rate: f64,
     /// Second-half E/G.
     pub formation_error: f64,
+    /// Mean progress toward the destination as a share of the top speed. Checkpoints saved
+    /// before the gate had it (2026-12-24) read it as met.
+    #[serde(default = "full_progress")]
+    pub progress_share: f64,
+}
+
+/// The progress share of figures recorded before it was (a gate they passed then).
+fn full_progress() -> f64 {
+    1.0
 }
 
 /// A level change, for the log and the metrics.
@@ -296,7 +320,8 @@ impl Curriculum {
                         let converged = (newer - older).abs() / older.abs().max(1.0) < rule.epsilon;
                         let performs = mean(rule.window, |f| f.clearance_kept_rate)
                             >= rule.min_collision_free_rate
-                            && mean(rule.window, |f| f.formation_error) <= rule.max_formation_error;
+                            && mean(rule.window, |f| f.formation_error) <= rule.max_formation_error
+                            && mean(rule.window, |f| f.progress_share) >= rule.min_progress;
                         converged && performs
                     })
                 .then_some(self.level + 1)
@@ -365,6 +390,15 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("max_level = 4"), "{err}");
+        let beyond_the_top_speed = CurriculumPlan::Adaptive(EscalationRule {
+            min_progress: 1.2,
+            ..EscalationRule::default()
+        });
+        let err = beyond_the_top_speed.validate(5).unwrap_err().to_string();
+        assert!(
+            err.contains("min_progress = 1.2") && err.contains("share"),
+            "{err}"
+        );
         let err = CurriculumPlan::Fixed(Vec::new()).validate(5).unwrap_err();
         assert_eq!(
             err,
@@ -412,6 +446,7 @@ mod tests {
             episode_return,
             clearance_kept_rate,
             formation_error,
+            progress_share: 0.8,
         }
     }
 
@@ -480,14 +515,18 @@ mod tests {
     }
 
     #[test]
-    fn figures_saved_before_the_clearance_read_their_collision_free_rate_as_kept() {
+    fn figures_saved_before_the_clearance_and_the_progress_read_as_kept_and_met() {
         let saved = r#"{"episode_return":-3.0,"collision_free_rate":0.75,"formation_error":0.01}"#;
         let read: LevelFigures = serde_json::from_str(saved).unwrap();
-        assert_eq!(read, figures(-3.0, 0.75, 0.01));
+        let met = LevelFigures {
+            progress_share: 1.0,
+            ..figures(-3.0, 0.75, 0.01)
+        };
+        assert_eq!(read, met);
     }
 
     #[test]
-    fn a_flat_return_waits_for_the_team_to_keep_its_clearance_and_formation() {
+    fn a_flat_return_waits_for_the_team_to_keep_its_clearance_and_formation_and_to_drive() {
         let mut sut = Curriculum::new(CurriculumPlan::Adaptive(rule(2)), 0);
         let mut k = 0u64;
         let mut feed = |sut: &mut Curriculum, f: LevelFigures, n: usize| {
@@ -508,10 +547,15 @@ mod tests {
             None,
             "out of formation"
         );
+        let standing = LevelFigures {
+            progress_share: 0.05,
+            ..figures(-10.0, 1.0, 0.01)
+        };
+        assert_eq!(feed(&mut sut, standing, 12), None, "formed, standing still");
         assert_eq!(
             feed(&mut sut, figures(-10.0, 0.95, 0.04), 3).map(|t| t.to),
             Some(1),
-            "both gates met over the last window"
+            "every gate met over the last window"
         );
     }
 }

@@ -363,6 +363,8 @@ impl Trainer {
                     formation_error: at_level
                         .formation_error_second_half
                         .unwrap_or(f64::INFINITY),
+                    progress_share: at_level.progress_mps.unwrap_or(0.0)
+                        / self.config.sim.vehicle.v_max as f64,
                 });
                 if let Some(t) =
                     self.curriculum
