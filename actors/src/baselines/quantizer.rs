@@ -5,7 +5,8 @@
 //! the comparison is one of decisions, not of actuators. A nearest-row rounding would lose every
 //! command between rows (a gentle turn would never happen); error diffusion (the sigma-delta
 //! idea) keeps, per agent, the residue of past roundings and adds it to the next command, so
-//! that over a few steps the actions average to the commands.
+//! that over a few steps the actions average to the commands. A learned policy acting `dither`
+//! ([`crate::Acting::Dither`]) goes through it too, with its distribution's mean command.
 
 use sim::World;
 
