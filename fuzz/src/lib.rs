@@ -176,8 +176,8 @@ fn car_policy() -> &'static Checkpoint {
 pub fn drive_lines(data: &[u8]) {
     let ckpt = car_policy();
     let net = ckpt.network().expect("the shipped car policy builds");
-    let mut runtime =
-        VehicleRuntime::new(net, &ckpt.config.sim, 0, None, Acting::Sample(7)).expect("vehicle 0 of 3");
+    let mut runtime = VehicleRuntime::new(net, &ckpt.config.sim, 0, None, Acting::Sample(7))
+        .expect("vehicle 0 of 3");
     drive::run_lines(&mut runtime, data, std::io::sink(), std::io::sink())
         .expect("reading from memory and writing to a sink cannot fail");
 }

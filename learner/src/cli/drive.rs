@@ -4,7 +4,6 @@ use clap::Args;
 use std::path::PathBuf;
 
 use crate::run::drive::{Drive, drive};
-use crate::run::evaluate::ActMode;
 
 /// Options of `relform drive`.
 #[derive(Args, Debug, Clone)]
@@ -22,11 +21,8 @@ pub struct DriveArgs {
     /// Seed of the action sampling; the same as `relform eval --seed` gives the same draws.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// How a policy acts on its distribution over the actions: `sample` (seeded, as in
-    /// training), `greedy` (the most probable) or `dither` (the distribution's mean command
-    /// through the baselines' error diffusion).
-    #[arg(long, value_enum, default_value_t = ActMode::Sample)]
-    pub act: ActMode,
+    #[command(flatten)]
+    pub acting: super::ActArg,
     /// Read datagrams on this UDP address (e.g. 127.0.0.1:7400) and answer each sender,
     /// instead of stdin and stdout.
     #[arg(long)]
@@ -39,7 +35,7 @@ pub fn run(args: DriveArgs) -> anyhow::Result<()> {
         checkpoint: args.checkpoint,
         agent: args.agent,
         period_s: args.period_s,
-        acting: args.act.with_seed(args.seed),
+        acting: args.acting.act.with_seed(args.seed),
         udp: args.udp,
     })
 }

@@ -3,9 +3,7 @@
 use clap::Args;
 use std::path::PathBuf;
 
-use crate::run::evaluate::{
-    ActMode, ControllerSpec, DEFAULT_MODEL, Evaluation, Experiment, evaluate,
-};
+use crate::run::evaluate::{ControllerSpec, DEFAULT_MODEL, Evaluation, Experiment, evaluate};
 
 /// Options of `relform eval`.
 #[derive(Args, Debug, Clone)]
@@ -36,11 +34,8 @@ pub struct EvalArgs {
     /// Episode k uses seed + k.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// How a policy acts on its distribution over the actions: `sample` (seeded, as in
-    /// training), `greedy` (the most probable) or `dither` (the distribution's mean command
-    /// through the baselines' error diffusion).
-    #[arg(long, value_enum, default_value_t = ActMode::Sample)]
-    pub act: ActMode,
+    #[command(flatten)]
+    pub acting: super::ActArg,
     /// One JSON object per controller instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -70,7 +65,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         level: args.level,
         episodes: args.episodes,
         seed: args.seed,
-        act: args.act,
+        act: args.acting.act,
         json: args.json,
         markdown: args.markdown,
         plot: args.plot,

@@ -19,9 +19,20 @@ pub mod render;
 pub mod sim;
 pub mod train;
 
+use crate::run::evaluate::ActMode;
 #[cfg(feature = "remote")]
 use crate::run::remote::RefusalLog;
 use crate::run::transport::remove_idle_iceoryx2_files;
+
+/// `--act`, shared by `eval`, `render` and `drive`.
+#[derive(clap::Args, Debug, Clone, Copy)]
+pub struct ActArg {
+    /// How a policy acts on its distribution over the actions: `sample` (seeded, as in
+    /// training), `greedy` (the most probable) or `dither` (the distribution's mean command
+    /// through the baselines' error diffusion).
+    #[arg(long, value_enum, default_value_t = ActMode::Sample)]
+    pub act: ActMode,
+}
 
 /// relform: multi-agent formation and obstacle avoidance with MAPPO, on one workstation.
 #[derive(Parser, Debug)]

@@ -3,7 +3,7 @@
 use clap::Args;
 use std::path::PathBuf;
 
-use crate::run::evaluate::{ActMode, ControllerSpec, DEFAULT_MODEL, Experiment, Rendering, render};
+use crate::run::evaluate::{ControllerSpec, DEFAULT_MODEL, Experiment, Rendering, render};
 
 /// Options of `relform render`.
 #[derive(Args, Debug, Clone)]
@@ -25,11 +25,8 @@ pub struct RenderArgs {
     /// The episode's seed.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// How a policy acts on its distribution over the actions: `sample` (seeded, as in
-    /// training), `greedy` (the most probable) or `dither` (the distribution's mean command
-    /// through the baselines' error diffusion).
-    #[arg(long, value_enum, default_value_t = ActMode::Sample)]
-    pub act: ActMode,
+    #[command(flatten)]
+    pub acting: super::ActArg,
     /// The GIF to write.
     #[arg(long, default_value = "runs/render/episode.gif")]
     pub output: PathBuf,
@@ -51,7 +48,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         experiment: args.scenario,
         level: args.level,
         seed: args.seed,
-        act: args.act,
+        act: args.acting.act,
         output: args.output,
         frame: args.frame,
         render_every: args.render_every,
