@@ -143,7 +143,7 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
     while version.is_none() && !stop {
         wait(&wakeup, &learner_alive)?;
         version = take_weights(&weights, &mut collector, params_len, settings.run_id)?.or(version);
-        stop = apply_control(&control, &mut collector)?;
+        stop = stop_requested(&control)?;
     }
     // The learner's subscriber must be attached before the first sample, or send() reaches nobody.
     let started = Instant::now();
@@ -227,7 +227,7 @@ pub fn run(settings: &ActorSettings) -> Result<()> {
         // Newest control and weights; in sync mode, once this policy version's share is sent,
         // wait until the learner publishes the next one.
         loop {
-            stop = apply_control(&control, &mut collector)?;
+            stop = stop_requested(&control)?;
             if let Some(v) = take_weights(&weights, &mut collector, params_len, run)? {
                 if v != current {
                     sent_at_version = 0;
@@ -264,7 +264,8 @@ fn wait(
     }
 }
 
-/// Loads the newest weights if any arrived; returns their version.
+/// Loads the newest weights if any arrived, and the curriculum level they are collected at;
+/// returns their version.
 fn take_weights(
     subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, [f32], WeightsHeader>,
     collector: &mut Collector,
@@ -292,13 +293,15 @@ fn take_weights(
     let scale = ValueScale::from_normalizer(normalizer).map_err(Error::BadWeights)?;
     collector.policy().params.read_flat(params)?;
     collector.set_value_scale(scale);
+    if header.level as usize != collector.level() {
+        collector.set_level(header.level as usize)?;
+    }
     Ok(Some(header.policy_version))
 }
 
-/// Applies the newest control message; returns whether to stop.
-fn apply_control(
+/// Reads the newest control message; returns whether to stop.
+fn stop_requested(
     subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, Control, ()>,
-    collector: &mut Collector,
 ) -> Result<bool> {
     let mut newest = None;
     while let Some(sample) = subscriber.receive().map_err(ipc("receiving control"))? {
@@ -306,8 +309,5 @@ fn apply_control(
     }
     let Some(c) = newest else { return Ok(false) };
     c.mode()?;
-    if c.level as usize != collector.level() {
-        collector.set_level(c.level as usize)?;
-    }
     Ok(c.stop != 0)
 }

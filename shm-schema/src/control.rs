@@ -1,5 +1,6 @@
-//! Control messages, learner → actors, read between chunks: the curriculum level, the mode,
-//! stop. Each carries the whole desired state, so the latest message is all an actor needs.
+//! Control messages, learner → actors, read between chunks: the mode and stop. Each carries the
+//! whole desired state, so the latest message is all an actor needs. The curriculum level is
+//! not here: it rides with the weights of each policy version (`crate::weights`).
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -24,12 +25,11 @@ pub enum Mode {
 #[type_name("relform::Control")]
 pub struct Control {
     pub schema_version: u32,
-    /// Curriculum level of the episodes started from now on.
-    pub level: u32,
     /// [`Mode`] as u32.
     pub mode: u32,
     /// 1: finish the current chunk and exit.
     pub stop: u32,
+    pub(crate) _reserved: u32,
     /// Increases with every message, so an actor can tell a new one from a repeat.
     pub sequence: u64,
 }
@@ -37,12 +37,12 @@ pub struct Control {
 const WHAT: &str = "control";
 
 impl Control {
-    pub fn new(sequence: u64, level: u32, mode: Mode, stop: bool) -> Self {
+    pub fn new(sequence: u64, mode: Mode, stop: bool) -> Self {
         Control {
             schema_version: crate::SCHEMA_VERSION,
-            level,
             mode: mode as u32,
             stop: stop as u32,
+            _reserved: 0,
             sequence,
         }
     }

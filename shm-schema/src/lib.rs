@@ -25,7 +25,7 @@ pub use error::{Error, Result};
 
 /// Version of every layout in this crate. Bump it whenever a header or a section changes, so a
 /// process of another build is refused by name instead of misreading memory.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// Alignment of every payload and of every section inside one, in bytes (a cache line, and
 /// enough for any element type here).

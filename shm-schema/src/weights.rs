@@ -1,5 +1,11 @@
-//! Policy weights, learner → actors: a version and the parameters as one flat f32 blob, latest
-//! only (the service keeps a history of 1, so an actor that starts late still gets the newest).
+//! Policy weights, learner → actors: a version, the curriculum level its chunks are collected
+//! at, and the parameters as one flat f32 blob, latest only (the service keeps a history of 1,
+//! so an actor that starts late still gets the newest).
+//!
+//! The level travels with the weights, not in a message of its own, so that a version and its
+//! level cannot part: sent apart (the level in the control message), an actor woken by the
+//! weights after a level change collected its next chunk at the old level or the new one as
+//! the two messages raced, and training among obstacles was not reproducible bit for bit.
 //!
 //! The payload is `params` floats of network parameters, in the order the network definition
 //! documents (`actors::policy`), followed by `normalizer` floats of whatever inference needs
@@ -16,9 +22,10 @@ use crate::error::{Error, Result};
 #[type_name("relform::WeightsHeader")]
 pub struct WeightsHeader {
     pub schema_version: u32,
-    _reserved: u32,
+    /// Curriculum level of the episodes that chunks collected with these weights start.
+    pub level: u32,
     pub run_id: u64,
-    /// Policy version v: chunks collected with these weights report v.
+    /// Policy version v: chunks collected with these weights report v (and `level`).
     pub policy_version: u64,
     /// Floats of network parameters at the start of the payload.
     pub params: u64,
@@ -29,10 +36,16 @@ pub struct WeightsHeader {
 const WHAT: &str = "weights";
 
 impl WeightsHeader {
-    pub fn new(run_id: u64, policy_version: u64, params: usize, normalizer: usize) -> Self {
+    pub fn new(
+        run_id: u64,
+        policy_version: u64,
+        level: u32,
+        params: usize,
+        normalizer: usize,
+    ) -> Self {
         WeightsHeader {
             schema_version: crate::SCHEMA_VERSION,
-            _reserved: 0,
+            level,
             run_id,
             policy_version,
             params: params as u64,

@@ -176,10 +176,18 @@ pub fn decode_chunk(bytes: &[u8]) -> Result<(ChunkEnvelope, ChunkHeader, Aligned
     Ok((envelope, header, AlignedBytes::copy_of(r.bytes)))
 }
 
-/// Policy weights as one message: the version, then the parameters and the normalizer state.
-pub fn encode_weights(policy_version: u64, params: &[f32], normalizer: &[f32]) -> Vec<u8> {
-    let mut w = Writer::new(WEIGHTS_TAG, 24 + 4 * (params.len() + normalizer.len()));
-    w.u64(policy_version)
+/// Policy weights as one message: the version, the level its chunks are collected at, then the
+/// parameters and the normalizer state.
+pub fn encode_weights(weights: &RemoteWeights) -> Vec<u8> {
+    let RemoteWeights {
+        policy_version,
+        level,
+        params,
+        normalizer,
+    } = weights;
+    let mut w = Writer::new(WEIGHTS_TAG, 28 + 4 * (params.len() + normalizer.len()));
+    w.u64(*policy_version)
+        .u32(*level)
         .u64(params.len() as u64)
         .u64(normalizer.len() as u64);
     for x in params.iter().chain(normalizer) {
@@ -188,11 +196,23 @@ pub fn encode_weights(policy_version: u64, params: &[f32], normalizer: &[f32]) -
     w.0
 }
 
-/// Weights read back from [`encode_weights`]'s bytes: (version, parameters, normalizer state).
-pub fn decode_weights(bytes: &[u8]) -> Result<(u64, Vec<f32>, Vec<f32>)> {
+/// A weights message off a link: what `crate::weights::WeightsHeader` says in shared memory,
+/// with the payload it heads.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RemoteWeights {
+    pub policy_version: u64,
+    /// Curriculum level of the episodes that chunks collected with these weights start.
+    pub level: u32,
+    pub params: Vec<f32>,
+    pub normalizer: Vec<f32>,
+}
+
+/// Weights read back from [`encode_weights`]'s bytes.
+pub fn decode_weights(bytes: &[u8]) -> Result<RemoteWeights> {
     const WHAT: &str = "remote weights";
     let mut r = Reader::open(WHAT, WEIGHTS_TAG, bytes)?;
-    let version = r.u64("policy_version")?;
+    let policy_version = r.u64("policy_version")?;
+    let level = r.u32("level")?;
     let params = r.u64("params")?;
     let normalizer = r.u64("normalizer")?;
     let expected = params
@@ -215,16 +235,18 @@ pub fn decode_weights(bytes: &[u8]) -> Result<(u64, Vec<f32>, Vec<f32>)> {
         .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
         .collect();
     let (p, n) = floats.split_at(params as usize);
-    Ok((version, p.to_vec(), n.to_vec()))
+    Ok(RemoteWeights {
+        policy_version,
+        level,
+        params: p.to_vec(),
+        normalizer: n.to_vec(),
+    })
 }
 
 /// The control state as one message.
 pub fn encode_control(control: &Control) -> Vec<u8> {
-    let mut w = Writer::new(CONTROL_TAG, 20);
-    w.u64(control.sequence)
-        .u32(control.level)
-        .u32(control.mode)
-        .u32(control.stop);
+    let mut w = Writer::new(CONTROL_TAG, 16);
+    w.u64(control.sequence).u32(control.mode).u32(control.stop);
     w.0
 }
 
@@ -234,9 +256,9 @@ pub fn decode_control(bytes: &[u8]) -> Result<Control> {
     let control = Control {
         schema_version: crate::SCHEMA_VERSION,
         sequence: r.u64("sequence")?,
-        level: r.u32("level")?,
         mode: r.u32("mode")?,
         stop: r.u32("stop")?,
+        _reserved: 0,
     };
     control.mode()?;
     Ok(control)

@@ -4,8 +4,8 @@
 use shm_schema::control::{Control, Mode};
 use shm_schema::rollout_chunk::{ChunkDims, ChunkHeader};
 use shm_schema::wire::{
-    ChunkEnvelope, decode_chunk, decode_control, decode_weights, encode_chunk, encode_control,
-    encode_weights,
+    ChunkEnvelope, RemoteWeights, decode_chunk, decode_control, decode_weights, encode_chunk,
+    encode_control, encode_weights,
 };
 use shm_schema::{ALIGNMENT, Error, SCHEMA_VERSION};
 
@@ -73,19 +73,24 @@ fn damaged_messages_are_refused_naming_what_is_wrong() {
     ));
     // Another message kind.
     assert!(matches!(
-        decode_chunk(&encode_control(&Control::new(1, 0, Mode::Train, false))),
+        decode_chunk(&encode_control(&Control::new(1, Mode::Train, false))),
         Err(Error::Invalid { field: "tag", .. })
     ));
     // Weights whose counts do not match their floats.
-    let mut weights = encode_weights(3, &[1.0, 2.0], &[0.5]);
+    let mut weights = encode_weights(&RemoteWeights {
+        policy_version: 3,
+        level: 1,
+        params: vec![1.0, 2.0],
+        normalizer: vec![0.5],
+    });
     weights.truncate(weights.len() - 4);
     assert!(matches!(
         decode_weights(&weights),
         Err(Error::PayloadLength { .. })
     ));
     // A control state with an unknown mode.
-    let mut control = encode_control(&Control::new(1, 0, Mode::Train, false));
-    let mode_at = 8 + 8 + 4;
+    let mut control = encode_control(&Control::new(1, Mode::Train, false));
+    let mode_at = 8 + 8;
     control[mode_at] = 9;
     assert!(matches!(
         decode_control(&control),
@@ -96,8 +101,13 @@ fn damaged_messages_are_refused_naming_what_is_wrong() {
 #[test]
 fn weights_and_control_read_back() {
     let params: Vec<f32> = (0..100).map(|i| i as f32 * 0.25 - 3.0).collect();
-    let (version, p, n) = decode_weights(&encode_weights(9, &params, &[1.5, -2.0])).unwrap();
-    assert_eq!((version, p, n), (9, params, vec![1.5, -2.0]));
-    let c = Control::new(12, 4, Mode::Distill, true);
+    let weights = RemoteWeights {
+        policy_version: 9,
+        level: 4,
+        params,
+        normalizer: vec![1.5, -2.0],
+    };
+    assert_eq!(decode_weights(&encode_weights(&weights)).unwrap(), weights);
+    let c = Control::new(12, Mode::Distill, true);
     assert_eq!(decode_control(&encode_control(&c)).unwrap(), c);
 }

@@ -601,9 +601,9 @@ impl HandHost {
         while self.version < at_least {
             assert!(start.elapsed() < LIMIT, "no weights of version {at_least}");
             if let Ok(Some(sample)) = self.weights.recv_timeout(Duration::from_millis(100)) {
-                let (version, _, _) =
+                let weights =
                     shm_schema::wire::decode_weights(&sample.payload().to_bytes()).unwrap();
-                self.version = self.version.max(version);
+                self.version = self.version.max(weights.policy_version);
             }
         }
     }

@@ -30,9 +30,12 @@ fn sigkill(pid: u32) {
     assert!(status.success(), "kill -KILL {pid}");
 }
 
+/// The curriculum level the actors start at, and the weights keep them at.
+const LEVEL: u32 = 1;
+
 fn config() -> SimConfig {
     let mut c = SimConfig::default();
-    c.scenario.level = 1;
+    c.scenario.level = LEVEL as usize;
     c.scenario.episode_length = 25;
     c
 }
@@ -129,7 +132,7 @@ fn three_actors_deliver_chunks_equal_to_a_single_process_run_of_the_same_seeds()
     let run_id = unique_run_id(1);
     let (mut sut, l, reference) = start(run_id, 3, None);
     let weights = weights_of(&reference);
-    sut.publish_weights(0, &weights, &[]).unwrap();
+    sut.publish_weights(0, LEVEL, &weights, &[]).unwrap();
 
     // At least 20 chunks from each of 3 actors (however the two cores schedule them), compared
     // byte for byte with this process's own collectors.
@@ -191,7 +194,7 @@ fn bytes_of(v: &shm_schema::rollout_chunk::ChunkView<'_>) -> Vec<u8> {
 fn a_killed_actor_is_respawned_and_only_whole_chunks_are_read() {
     let run_id = unique_run_id(2);
     let (mut sut, _l, reference) = start(run_id, 2, None);
-    sut.publish_weights(0, &weights_of(&reference), &[])
+    sut.publish_weights(0, LEVEL, &weights_of(&reference), &[])
         .unwrap();
     drop(sut.collect(6, TIMEOUT).unwrap());
 
@@ -234,7 +237,7 @@ fn weights_published_at_a_version_reach_every_actor_and_chunks_report_it() {
     // Sync mode: two chunks per version, then each actor waits for the next weights.
     let (mut sut, _l, reference) = start(run_id, 3, Some(2));
     let weights = weights_of(&reference);
-    sut.publish_weights(0, &weights, &[]).unwrap();
+    sut.publish_weights(0, LEVEL, &weights, &[]).unwrap();
     let first = sut.collect(6, TIMEOUT).unwrap();
     assert!(
         first
@@ -245,7 +248,7 @@ fn weights_published_at_a_version_reach_every_actor_and_chunks_report_it() {
     );
     drop(first);
 
-    sut.publish_weights(7, &weights, &[]).unwrap();
+    sut.publish_weights(7, LEVEL, &weights, &[]).unwrap();
     let second = sut.collect(6, TIMEOUT).unwrap();
     let views = second.views().unwrap();
     assert!(
@@ -258,10 +261,9 @@ fn weights_published_at_a_version_reach_every_actor_and_chunks_report_it() {
     assert_eq!(actors, vec![0, 1, 2], "all three actors received v7");
     drop(second);
 
-    // A curriculum level reaches the actors between chunks, like the weights.
-    sut.publish_control(3, shm_schema::control::Mode::Train, false)
-        .unwrap();
-    sut.publish_weights(8, &weights, &[]).unwrap();
+    // The curriculum level rides with the weights: every chunk of a version is collected at the
+    // level published with it, so no chunk of v8 can start at the level before.
+    sut.publish_weights(8, 3, &weights, &[]).unwrap();
     let third = sut.collect(6, TIMEOUT).unwrap();
     assert!(
         third
@@ -278,7 +280,7 @@ fn weights_published_at_a_version_reach_every_actor_and_chunks_report_it() {
 fn a_slow_learner_makes_the_actor_wait_and_no_chunk_is_lost() {
     let run_id = unique_run_id(6);
     let (mut sut, _l, reference) = start_with(launch(run_id, None), 1, 2);
-    sut.publish_weights(0, &weights_of(&reference), &[])
+    sut.publish_weights(0, LEVEL, &weights_of(&reference), &[])
         .unwrap();
     // The learner does not read for a while: the actor fills the 2-chunk buffer and must wait.
     std::thread::sleep(Duration::from_millis(1500));
@@ -306,7 +308,7 @@ fn an_actor_blocked_on_a_learner_that_stopped_reading_gives_up_after_its_timeout
     let mut l = launch(run_id, None);
     l.backpressure_timeout_s = 0.5;
     let (mut sut, _l, reference) = start_with(l, 1, 1);
-    sut.publish_weights(0, &weights_of(&reference), &[])
+    sut.publish_weights(0, LEVEL, &weights_of(&reference), &[])
         .unwrap();
     drop(sut.collect(1, TIMEOUT).unwrap());
     let pid = sut.actor_pid(0).unwrap();
@@ -352,7 +354,7 @@ fn an_actor_killed_again_and_again_before_its_first_chunk_is_started_again_each_
             }
         }
     }
-    sut.publish_weights(0, &weights_of(&reference), &[])
+    sut.publish_weights(0, LEVEL, &weights_of(&reference), &[])
         .unwrap();
     drop(sut.collect(2, TIMEOUT).unwrap());
     assert_eq!(sut.stats().actors[0].counts.respawns, 4);
@@ -365,7 +367,7 @@ fn an_actor_that_fails_at_every_start_is_reported_not_restarted_forever() {
     let mut l = launch(run_id, None);
     l.config_toml = "[lidar]\nbeams = 12\n".into();
     let (mut sut, _l, reference) = start_with(l, 1, 2);
-    sut.publish_weights(0, &weights_of(&reference), &[])
+    sut.publish_weights(0, LEVEL, &weights_of(&reference), &[])
         .unwrap();
     let err = sut
         .collect(1, TIMEOUT)

@@ -184,20 +184,20 @@ impl Bridge {
             };
             if let Ok(Some(sample)) = self.control.try_recv() {
                 let c = wire::decode_control(&sample.payload().to_bytes())?;
-                joined
-                    .transport
-                    .publish_control(c.level, c.mode()?, c.stop != 0)?;
+                joined.transport.publish_control(c.mode()?, c.stop != 0)?;
                 if c.stop != 0 {
                     tracing::info!("the learner stopped the run");
                     return self.stop();
                 }
             }
             if let Ok(Some(sample)) = self.weights.try_recv() {
-                let (version, params, normalizer) =
-                    wire::decode_weights(&sample.payload().to_bytes())?;
-                joined
-                    .transport
-                    .publish_weights(version, &params, &normalizer)?;
+                let w = wire::decode_weights(&sample.payload().to_bytes())?;
+                joined.transport.publish_weights(
+                    w.policy_version,
+                    w.level,
+                    &w.params,
+                    &w.normalizer,
+                )?;
             }
             while let Ok(Some(sample)) = self.acks.try_recv() {
                 let ack: Ack = serde_json::from_slice(&sample.payload().to_bytes())

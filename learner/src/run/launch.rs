@@ -184,16 +184,18 @@ pub fn start_actors(
     })?)
 }
 
-/// Sends `net`'s parameters as policy `version`, with the value normalizer's section.
+/// Sends `net`'s parameters as policy `version`, with the value normalizer's section, its chunks
+/// to be collected at curriculum `level`.
 pub fn publish_network(
     transport: &mut Transport,
     version: u64,
+    level: usize,
     net: &ActorCritic,
     normalizer: &[f32; ValueScale::FLOATS],
 ) -> anyhow::Result<()> {
     let mut params = vec![0.0; net.params.len()];
     net.params.write_flat(&mut params)?;
-    transport.publish_weights(version, &params, normalizer)?;
+    transport.publish_weights(version, level as u32, &params, normalizer)?;
     Ok(())
 }
 

@@ -273,10 +273,12 @@ impl Trainer {
         )
     }
 
+    /// Sends the current weights, their chunks to be collected at the curriculum's level.
     fn publish(&self, transport: &mut Transport) -> anyhow::Result<()> {
         publish_network(
             transport,
             self.version,
+            self.curriculum.level,
             &self.mappo.net,
             &self.mappo.normalizer_section(),
         )
@@ -286,7 +288,7 @@ impl Trainer {
     fn train(mut self, _lock: RunDirLock) -> anyhow::Result<()> {
         let mut transport = self.start_transport()?;
         transport.set_interrupt(Arc::clone(&self.interrupted));
-        transport.publish_control(self.curriculum.level as u32, Mode::Train, false)?;
+        transport.publish_control(Mode::Train, false)?;
         self.publish(&mut transport)?;
         let r = self.config.rollout.clone();
         let chunks = r.actors * r.chunks_per_actor;
@@ -348,8 +350,9 @@ impl Trainer {
                 self.version += 1;
                 self.env_steps += env_steps;
                 self.agent_steps += env_steps * agents;
-                self.publish(&mut transport)?;
 
+                // The curriculum decides before the new weights go out: they carry the level
+                // their chunks are collected at.
                 let level = self.curriculum.level;
                 let at_level: Vec<EpisodeRecord> = records
                     .iter()
@@ -379,8 +382,8 @@ impl Trainer {
                             "curriculum level raised"
                         )
                     });
-                    transport.publish_control(t.to as u32, Mode::Train, false)?;
                 }
+                self.publish(&mut transport)?;
                 let stats = transport.stats();
                 let wall_s = self.wall_before + started.elapsed().as_secs_f64();
                 let episodes = EpisodeMetrics::of(&records);

@@ -484,10 +484,12 @@ impl Transport {
             .map(Child::id)
     }
 
-    /// Publishes policy `version` (latest only) and wakes the actors.
+    /// Publishes policy `version` (latest only), whose chunks start their episodes at curriculum
+    /// `level`, and wakes the actors.
     pub fn publish_weights(
         &mut self,
         version: u64,
+        level: u32,
         params: &[f32],
         normalizer: &[f32],
     ) -> Result<(), TransportError> {
@@ -506,12 +508,13 @@ impl Transport {
         *sample.user_header_mut() = WeightsHeader::new(
             self.settings.run_id,
             version,
+            level,
             params.len(),
             normalizer.len(),
         );
         sample.send().map_err(ipc("sending weights"))?;
         if let Some(remote) = &mut self.remote {
-            remote.publish_weights(version, params, normalizer);
+            remote.publish_weights(version, level, params, normalizer);
         }
         self.version = version;
         self.wake_actors()
@@ -520,12 +523,11 @@ impl Transport {
     /// Publishes the control state (latest only) and wakes the actors.
     pub fn publish_control(
         &mut self,
-        level: u32,
         mode: shm_schema::control::Mode,
         stop: bool,
     ) -> Result<(), TransportError> {
         self.control_sequence += 1;
-        let message = Control::new(self.control_sequence, level, mode, stop);
+        let message = Control::new(self.control_sequence, mode, stop);
         self.control
             .send_copy(message)
             .map_err(ipc("sending control"))?;
@@ -873,12 +875,11 @@ impl Transport {
     /// Tells the actors to stop, waits for them (killing any that do not stop within `grace`),
     /// and removes the run's services (and iceoryx2's global files when nothing else uses them).
     pub fn shutdown(mut self, grace: Duration) -> Result<(), TransportError> {
-        let level = self.last_control.level;
         let mode = self
             .last_control
             .mode()
             .unwrap_or(shm_schema::control::Mode::Train);
-        self.publish_control(level, mode, true)?;
+        self.publish_control(mode, true)?;
         let deadline = Instant::now() + grace;
         for child in self.children.iter_mut().filter_map(Option::as_mut) {
             // Chunks an actor sends while stopping are released with the subscriber.

@@ -207,8 +207,19 @@ impl RemoteActors {
     }
 
     /// Sends weights to every host (and keeps them for hosts that join later).
-    pub fn publish_weights(&mut self, version: u64, params: &[f32], normalizer: &[f32]) {
-        let bytes = wire::encode_weights(version, params, normalizer);
+    pub fn publish_weights(
+        &mut self,
+        version: u64,
+        level: u32,
+        params: &[f32],
+        normalizer: &[f32],
+    ) {
+        let bytes = wire::encode_weights(&wire::RemoteWeights {
+            policy_version: version,
+            level,
+            params: params.to_vec(),
+            normalizer: normalizer.to_vec(),
+        });
         self.put(keys::WEIGHTS, bytes.clone());
         self.last_weights = Some(bytes);
     }

@@ -44,7 +44,13 @@ impl RemoteActors {
         match *self {}
     }
 
-    pub fn publish_weights(&mut self, _version: u64, _params: &[f32], _normalizer: &[f32]) {
+    pub fn publish_weights(
+        &mut self,
+        _version: u64,
+        _level: u32,
+        _params: &[f32],
+        _normalizer: &[f32],
+    ) {
         match *self {}
     }
 
