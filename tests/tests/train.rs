@@ -552,9 +552,11 @@ fn async_actors_keep_the_policy_lag_at_most_one() {
 }
 
 /// A seed is one run: the same flags give the same update bit for bit, whatever order the
-/// actors' chunks arrive in; and one actor or two sharing the same environments sample the same
-/// actions in the same episodes, so their updates agree to float rounding (the actors' inference
-/// batches differ in size, and with them the last bits of the critic's values).
+/// actors' chunks arrive in and across a rise of the curriculum's level (the level rides with the
+/// weights; sent apart, it raced the actors' next chunk); and one actor or two sharing the same
+/// environments sample the same actions in the same episodes, so their updates agree to float
+/// rounding (the actors' inference batches differ in size, and with them the last bits of the
+/// critic's values).
 #[test]
 fn a_seed_trains_the_same_update_every_time_and_with_any_number_of_actors() {
     let dir = scratch("same-update");
@@ -577,12 +579,19 @@ fn a_seed_trains_the_same_update_every_time_and_with_any_number_of_actors() {
         stdout_of(
             &relform()
                 .args(["train", "--no-progress", "--seed", "3", "--actors", actors])
-                .args(["--total-env-steps", "3200", "--curriculum", "0:1M"])
+                .args(["--total-env-steps", "3200", "--curriculum", "0:1600,1:1M"])
                 .args(run_files(&scenario, &training, &run))
                 .output()
                 .unwrap(),
         );
-        metrics(&run)
+        let lines = metrics(&run);
+        let levels: Vec<u64> = lines.iter().map(|m| m["level"].as_u64().unwrap()).collect();
+        assert_eq!(
+            levels,
+            [0, 0, 1, 1],
+            "{name}: level 1 after 1 600 env steps"
+        );
+        lines
             .iter()
             .map(|m| figures.map(|k| m[k].as_f64().unwrap()).to_vec())
             .collect()
