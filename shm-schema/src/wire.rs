@@ -178,16 +178,15 @@ pub fn decode_chunk(bytes: &[u8]) -> Result<(ChunkEnvelope, ChunkHeader, Aligned
 
 /// Policy weights as one message: the version, the level its chunks are collected at, then the
 /// parameters and the normalizer state.
-pub fn encode_weights(weights: &RemoteWeights) -> Vec<u8> {
-    let RemoteWeights {
-        policy_version,
-        level,
-        params,
-        normalizer,
-    } = weights;
+pub fn encode_weights(
+    policy_version: u64,
+    level: u32,
+    params: &[f32],
+    normalizer: &[f32],
+) -> Vec<u8> {
     let mut w = Writer::new(WEIGHTS_TAG, 28 + 4 * (params.len() + normalizer.len()));
-    w.u64(*policy_version)
-        .u32(*level)
+    w.u64(policy_version)
+        .u32(level)
         .u64(params.len() as u64)
         .u64(normalizer.len() as u64);
     for x in params.iter().chain(normalizer) {

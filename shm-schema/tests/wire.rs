@@ -77,12 +77,7 @@ fn damaged_messages_are_refused_naming_what_is_wrong() {
         Err(Error::Invalid { field: "tag", .. })
     ));
     // Weights whose counts do not match their floats.
-    let mut weights = encode_weights(&RemoteWeights {
-        policy_version: 3,
-        level: 1,
-        params: vec![1.0, 2.0],
-        normalizer: vec![0.5],
-    });
+    let mut weights = encode_weights(3, 1, &[1.0, 2.0], &[0.5]);
     weights.truncate(weights.len() - 4);
     assert!(matches!(
         decode_weights(&weights),
@@ -107,7 +102,13 @@ fn weights_and_control_read_back() {
         params,
         normalizer: vec![1.5, -2.0],
     };
-    assert_eq!(decode_weights(&encode_weights(&weights)).unwrap(), weights);
+    let bytes = encode_weights(
+        weights.policy_version,
+        weights.level,
+        &weights.params,
+        &weights.normalizer,
+    );
+    assert_eq!(decode_weights(&bytes).unwrap(), weights);
     let c = Control::new(12, Mode::Distill, true);
     assert_eq!(decode_control(&encode_control(&c)).unwrap(), c);
 }

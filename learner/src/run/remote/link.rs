@@ -214,12 +214,7 @@ impl RemoteActors {
         params: &[f32],
         normalizer: &[f32],
     ) {
-        let bytes = wire::encode_weights(&wire::RemoteWeights {
-            policy_version: version,
-            level,
-            params: params.to_vec(),
-            normalizer: normalizer.to_vec(),
-        });
+        let bytes = wire::encode_weights(version, level, params, normalizer);
         self.put(keys::WEIGHTS, bytes.clone());
         self.last_weights = Some(bytes);
     }
