@@ -293,9 +293,7 @@ fn take_weights(
     let scale = ValueScale::from_normalizer(normalizer).map_err(Error::BadWeights)?;
     collector.policy().params.read_flat(params)?;
     collector.set_value_scale(scale);
-    if header.level as usize != collector.level() {
-        collector.set_level(header.level as usize)?;
-    }
+    collector.set_level(header.level as usize)?;
     Ok(Some(header.policy_version))
 }
 

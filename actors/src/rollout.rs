@@ -202,9 +202,19 @@ impl Collector {
         self.value_scale = scale;
     }
 
-    /// Sets the curriculum level of episodes started from now on.
+    /// Sets the curriculum level of the episodes started from now on; before the first chunk,
+    /// of the episodes about to start too ([`VecEnv::restart_first_episodes_at`]), so that an
+    /// actor built from a configuration at another level (a resumed run's, a respawned one, a
+    /// late host's) collects nothing at a level its weights do not name.
     pub fn set_level(&mut self, level: usize) -> Result<()> {
-        self.env.set_level(level)?;
+        if level == self.level {
+            return Ok(());
+        }
+        if self.carry.is_none() {
+            self.env.restart_first_episodes_at(level)?;
+        } else {
+            self.env.set_level(level)?;
+        }
         self.level = level;
         Ok(())
     }
@@ -620,10 +630,11 @@ mod tests {
         }
     }
 
-    #[test]
-    fn carried_gru_states_do_not_chain_the_rollouts_graph() {
-        let settings = CollectorSettings {
-            config: SimConfig::default(),
+    fn particle_settings(level: usize) -> CollectorSettings {
+        let mut config = SimConfig::default();
+        config.scenario.level = level;
+        CollectorSettings {
+            config,
             envs: 2,
             steps: 3,
             max_episodes: 2,
@@ -633,18 +644,54 @@ mod tests {
             rehearsal: 0.0,
             per_agent_policies: false,
             distill: None,
-        };
-        let mut sut = Collector::new(&settings, 1).unwrap();
+        }
+    }
+
+    /// Fills one chunk; returns its observations.
+    fn fill_chunk(sut: &mut Collector) -> Vec<f32> {
         let dims = sut.dims();
         let bytes = ChunkLayout::of(&dims).unwrap().bytes;
         let mut buffer = vec![0u64; bytes / 8 + 16];
         let all: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
         let skip = all.as_ptr().align_offset(shm_schema::ALIGNMENT);
+        let mut chunk = carve(&mut all[skip..skip + bytes], &dims).unwrap();
+        sut.fill(&mut chunk).unwrap();
+        chunk.obs.to_vec()
+    }
+
+    #[test]
+    fn carried_gru_states_do_not_chain_the_rollouts_graph() {
+        let mut sut = Collector::new(&particle_settings(0), 1).unwrap();
         for _ in 0..2 {
-            sut.fill(&mut carve(&mut all[skip..skip + bytes], &dims).unwrap())
-                .unwrap();
+            fill_chunk(&mut sut);
         }
         // A state that tracked ops would hold every earlier step's tensors alive.
         assert!(!sut.actor_h.track_op() && !sut.critic_h.track_op());
+    }
+
+    /// A resumed run's actor is built from the run's first level and told the curriculum's by
+    /// its first weights: its first chunk is the one an actor built at that level collects.
+    #[test]
+    fn a_level_set_before_the_first_chunk_starts_the_first_episodes_at_it() {
+        let obstacles = |c: &Collector| -> Vec<Vec<sim::lidar::Circle>> {
+            c.env
+                .worlds()
+                .iter()
+                .map(|w| w.obstacles().to_vec())
+                .collect()
+        };
+        let mut told = Collector::new(&particle_settings(0), 1).unwrap();
+        told.set_level(3).unwrap();
+        let mut built = Collector::new(&particle_settings(3), 1).unwrap();
+        let mut empty_room = Collector::new(&particle_settings(0), 1).unwrap();
+        assert_eq!(obstacles(&told), obstacles(&built));
+        assert!(obstacles(&told).iter().all(|room| !room.is_empty()));
+        assert_eq!(fill_chunk(&mut told), fill_chunk(&mut built));
+
+        // Once it has stepped, the episodes under way keep their empty room.
+        fill_chunk(&mut empty_room);
+        empty_room.set_level(3).unwrap();
+        assert!(obstacles(&empty_room).iter().all(Vec::is_empty));
+        assert_eq!(empty_room.level(), 3);
     }
 }

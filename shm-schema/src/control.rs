@@ -25,12 +25,14 @@ pub enum Mode {
 #[type_name("relform::Control")]
 pub struct Control {
     pub schema_version: u32,
-    /// [`Mode`] as u32.
+    /// [`Mode`] as u32: what the run collects for, checked and passed on (an actor's launch
+    /// settings, not this field, decide what it computes).
     pub mode: u32,
     /// 1: finish the current chunk and exit.
     pub stop: u32,
+    /// Padding, zero: keeps `sequence` 8-aligned with no uninitialised bytes.
     pub(crate) _reserved: u32,
-    /// Increases with every message, so an actor can tell a new one from a repeat.
+    /// Increases with every message (each names the whole state, so actors read the newest).
     pub sequence: u64,
 }
 

@@ -1,11 +1,12 @@
 //! The messages relform's actor processes and its learner exchange through iceoryx2 shared
-//! memory (DESIGN.md "Data flow"), one file per message:
+//! memory (docs/TRANSPORT.md), one file per message:
 //!
 //! - [`rollout_chunk`]: T steps × E envs × N_max agents of trajectory, written in place by an
 //!   actor, read in place by the learner; its sections sit at offsets computed by one function,
 //!   [`rollout_chunk::ChunkLayout::of`];
-//! - [`weights`]: a policy version and its parameters as one flat f32 blob (latest only);
-//! - [`control`]: curriculum level, mode, stop;
+//! - [`weights`]: a policy version, its curriculum level and its parameters as one flat f32
+//!   blob (latest only);
+//! - [`control`]: mode, stop;
 //! - [`services`]: every service name, each scoped by the run id;
 //! - [`domain`]: where those services' files live, closed to other users;
 //! - [`wire`]: the same messages as bytes on a network link, for actor hosts on other machines.

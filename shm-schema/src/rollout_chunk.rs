@@ -120,7 +120,8 @@ pub struct ChunkHeader {
     pub sequence: u64,
     /// Version of the policy whose actions, log-probs and values it holds.
     pub policy_version: u64,
-    /// Curriculum level the chunk was collected at.
+    /// Curriculum level of the policy version: the level the chunk's new episodes start at (an
+    /// episode under way at a rise finishes at its own; each episode record names it).
     pub level: u32,
     /// Entries of the `episodes` section in use.
     pub episodes: u32,

@@ -223,6 +223,27 @@ impl VecEnv {
         self.worlds.iter_mut().try_for_each(|w| w.set_level(level))
     }
 
+    /// Starts every env's first episode over at `level`, from the same seed and with the same
+    /// staggered cut (drawn as any episode's start is, the rehearsal included): for envs told
+    /// their level before their first step, as an actor is whose first weights name another
+    /// level than the configuration it was built from (a resumed run, a respawned actor, a
+    /// host that joins late). Envs that have stepped keep their episodes
+    /// ([`VecEnv::set_level`]).
+    pub fn restart_first_episodes_at(&mut self, level: usize) -> Result<()> {
+        if self.worlds.iter().any(|w| w.t() > 0) || self.episodes_started.iter().any(|&n| n > 1) {
+            return Err(Error::config(
+                "level",
+                level,
+                "the envs have stepped: only a first episode not yet begun starts over",
+            ));
+        }
+        for (world, &env) in self.worlds.iter_mut().zip(&self.run_index) {
+            world.set_level(level)?;
+            world.reset(episode_seed(self.seed, env, 0));
+        }
+        Ok(())
+    }
+
     /// The share of episodes started at a lower level ([`crate::World::set_rehearsal`]).
     pub fn set_rehearsal(&mut self, share: f32) -> Result<()> {
         self.worlds

@@ -106,6 +106,31 @@ fn a_restart_begins_each_envs_next_episode_and_reports_none() {
 }
 
 #[test]
+fn first_episodes_restarted_at_a_level_are_those_of_envs_built_at_it() {
+    let config = with_length(30);
+    let mut told = VecEnv::part_of_run(params(config.clone()), 0..3, 0, 21, 1).unwrap();
+    told.restart_first_episodes_at(3).unwrap();
+    let mut built = VecEnv::part_of_run(params(config), 0..3, 3, 21, 1).unwrap();
+    let rooms = |env: &VecEnv| -> Vec<Vec<Circle>> {
+        env.worlds()
+            .iter()
+            .map(|w| w.obstacles().to_vec())
+            .collect()
+    };
+    assert_eq!(rooms(&told), rooms(&built));
+    assert!(rooms(&told).iter().all(|room| !room.is_empty()));
+    let (mut t, mut b) = (Buffers::for_env(&mut told), Buffers::for_env(&mut built));
+    // Through the staggered cuts and into the second episodes.
+    for _ in 0..40 {
+        t.step(&mut told);
+        b.step(&mut built);
+        assert_eq!((&t.obs, &t.dones), (&b.obs, &b.dones));
+    }
+    let refused = told.restart_first_episodes_at(2).unwrap_err().to_string();
+    assert!(refused.contains("`level` = 2"), "{refused}");
+}
+
+#[test]
 fn staggered_first_episodes_spread_the_envs_over_the_episode() {
     let length = 40u32;
     let envs = 64;

@@ -261,8 +261,9 @@ fn weights_published_at_a_version_reach_every_actor_and_chunks_report_it() {
     assert_eq!(actors, vec![0, 1, 2], "all three actors received v7");
     drop(second);
 
-    // The curriculum level rides with the weights: every chunk of a version is collected at the
-    // level published with it, so no chunk of v8 can start at the level before.
+    // The curriculum level rides with the weights: every chunk of a version reports the level
+    // published with it, the level its new episodes start at, so no chunk of v8 can report the
+    // level before.
     sut.publish_weights(8, 3, &weights, &[]).unwrap();
     let third = sut.collect(6, TIMEOUT).unwrap();
     assert!(

@@ -322,7 +322,7 @@ impl Distillation {
     fn run(mut self, _lock: RunDirLock) -> anyhow::Result<()> {
         let mut transport = self.start_transport()?;
         transport.set_interrupt(Arc::clone(&self.interrupted));
-        transport.publish_control(Mode::Train, false)?;
+        transport.publish_control(Mode::Distill, false)?;
         self.publish(&mut transport, 0)?;
         let run_dir = self.session.run_dir.clone();
         let metrics_path = run_dir.join(METRICS_FILE);

@@ -1,5 +1,5 @@
 //! Starting a run's actor processes and the receiving transport, for training and distillation
-//! alike (DESIGN.md "Data flow": the learner's side of the wiring).
+//! alike (docs/TRANSPORT.md: the learner's side of the wiring).
 //!
 //! An [`ActorLaunch`] is what every actor of a run shares; the learner hands it to each actor it
 //! spawns as one JSON argument (`relform actor --launch JSON --actor-id k`), and the actor turns

@@ -1,10 +1,11 @@
-//! The training loop of `relform train` (DESIGN.md "Data flow").
+//! The training loop of `relform train` (docs/ARCHITECTURE.md, "One rollout chunk").
 //!
 //! Each iteration: collect every actor's chunks from shared memory → MAPPO update (`mappo`) →
-//! publish the new weights → curriculum controller (`curriculum`) → one metrics line
-//! (`metrics`) → every `checkpoint_every` iterations a checkpoint (`checkpoint`). In sync mode
-//! (the default) the actors wait for each new policy, so every chunk is on-policy and the
-//! update has both cores; in async mode they keep collecting with the newest weights they have.
+//! curriculum controller (`curriculum`) → publish the new weights with their level → one
+//! metrics line (`metrics`) → every `checkpoint_every` iterations a checkpoint (`checkpoint`).
+//! In sync mode (the default) the actors wait for each new policy, so every chunk is on-policy
+//! and the update has both cores; in async mode they keep collecting with the newest weights
+//! they have.
 //!
 //! Ctrl-C (or SIGTERM) lets the current iteration finish, writes a checkpoint and stops the
 //! actors; the actors run in their own process group, so the terminal's signal reaches only

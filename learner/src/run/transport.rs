@@ -1,4 +1,4 @@
-//! The learner's receiving side of the zero-copy rollout transport (DESIGN.md "Data flow").
+//! The learner's receiving side of the zero-copy rollout transport (docs/TRANSPORT.md).
 //!
 //! [`Transport::start`] cleans up what crashed runs left in shared memory, creates every service
 //! of the run (refusing a run id that is already in use), and spawns the actor processes.

@@ -1,4 +1,4 @@
-//! Actor hosts on other machines, over Zenoh (docs/DISTRIBUTED.md; DESIGN.md "Data flow").
+//! Actor hosts on other machines, over Zenoh (docs/DISTRIBUTED.md).
 //!
 //! Inside each host the actors write chunks into that host's iceoryx2 services as always; one
 //! bridge process per actor host (`relform actors --connect`, [`crate::run::actor_host`])
