@@ -1,6 +1,7 @@
-//! The four boundaries where relform reads bytes from outside, as libFuzzer harnesses
+//! The five boundaries where relform reads bytes from outside, as libFuzzer harnesses
 //! (`scripts/fuzz.sh` runs them): a rollout chunk in shared memory (`shm_schema::rollout_chunk`),
-//! the scenario and training TOML files, a checkpoint file, and `relform drive`'s message lines.
+//! a message off an actor host's network link (`shm_schema::wire`, the join handshake), the
+//! scenario and training TOML files, a checkpoint file, and `relform drive`'s message lines.
 //! Each harness feeds the bytes through the code the program runs and asserts what that code
 //! promises its callers: any input is an answer or an error, never a panic, a hang or an
 //! out-of-bounds read. A crash found here becomes a regression test in the crate it is in.
@@ -12,8 +13,10 @@ use actors::Acting;
 use actors::drive::{self, VehicleRuntime};
 use learner::run::checkpoint::Checkpoint;
 use learner::run::config::{RunConfig, TrainFile};
+use learner::run::remote::{Ack, JoinReply, JoinRequest};
 use shm_schema::SCHEMA_VERSION;
 use shm_schema::rollout_chunk::{ChunkDims, ChunkHeader, ChunkLayout, flags, validate};
+use shm_schema::wire;
 use sim::{SimConfig, World, WorldParams};
 
 /// Reads fixed-size values off the fuzzer's bytes; zeros once they run out.
@@ -122,6 +125,53 @@ pub fn rollout_chunk(data: &[u8]) {
         view.rewards,
     ] {
         assert!(floats.iter().all(|x| x.is_finite()));
+    }
+}
+
+/// A message off an actor host's link (docs/DISTRIBUTED.md). The first byte picks the kind; a
+/// binary message is framed with its tag and the schema version XORed with input bytes (zeros
+/// keep it current), so the fuzzer reaches past the framing. A message that is read back must
+/// encode to the same bytes: nothing it carried was dropped or invented. The join handshake's
+/// JSON is read as the learner and the bridge read it.
+pub fn remote_messages(data: &[u8]) {
+    let mut input = Input(data);
+    let kind = input.u8() % 6;
+    let schema = SCHEMA_VERSION ^ input.u32();
+    let body = input.0;
+    let framed = |tag: [u8; 4]| [&tag[..], &schema.to_le_bytes(), body].concat();
+    match kind {
+        0 => {
+            let bytes = framed(wire::CHUNK_TAG);
+            if let Ok((envelope, header, payload)) = wire::decode_chunk(&bytes) {
+                assert_eq!(
+                    wire::encode_chunk(&envelope, &header, payload.as_slice()),
+                    bytes
+                );
+            }
+        }
+        1 => {
+            let bytes = framed(wire::WEIGHTS_TAG);
+            if let Ok(w) = wire::decode_weights(&bytes) {
+                let again =
+                    wire::encode_weights(w.policy_version, w.level, &w.params, &w.normalizer);
+                assert_eq!(again, bytes);
+            }
+        }
+        2 => {
+            let bytes = framed(wire::CONTROL_TAG);
+            if let Ok(control) = wire::decode_control(&bytes) {
+                assert_eq!(wire::encode_control(&control), bytes);
+            }
+        }
+        3 => {
+            let _ = serde_json::from_slice::<JoinRequest>(body);
+        }
+        4 => {
+            let _ = serde_json::from_slice::<JoinReply>(body);
+        }
+        _ => {
+            let _ = serde_json::from_slice::<Ack>(body);
+        }
     }
 }
 

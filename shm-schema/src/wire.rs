@@ -12,9 +12,10 @@ use crate::error::{Error, Result};
 use crate::rollout_chunk::{ChunkDims, ChunkHeader};
 use crate::{ALIGNMENT, check_schema};
 
-const CHUNK_TAG: [u8; 4] = *b"RFCK";
-const WEIGHTS_TAG: [u8; 4] = *b"RFWT";
-const CONTROL_TAG: [u8; 4] = *b"RFCT";
+/// The four bytes each message starts with, before the schema version.
+pub const CHUNK_TAG: [u8; 4] = *b"RFCK";
+pub const WEIGHTS_TAG: [u8; 4] = *b"RFWT";
+pub const CONTROL_TAG: [u8; 4] = *b"RFCT";
 
 /// Who sent a chunk across hosts: the learner counts gaps and duplicates per (host incarnation,
 /// actor slot) by the link sequence, which the host's bridge numbers from 0 without gaps over
@@ -96,6 +97,17 @@ impl<'a> Reader<'a> {
         }
         check_schema(r.u32("schema_version")?, what)?;
         Ok(r)
+    }
+    /// Refuses bytes after the last field: a longer message is another layout, not this one.
+    fn finish(self, expected: usize) -> Result<()> {
+        if self.bytes.is_empty() {
+            return Ok(());
+        }
+        Err(Error::PayloadLength {
+            what: self.what,
+            found: expected + self.bytes.len(),
+            expected,
+        })
     }
     fn take(&mut self, n: usize, field: &'static str) -> Result<&'a [u8]> {
         if self.bytes.len() < n {
@@ -242,14 +254,17 @@ pub fn decode_weights(bytes: &[u8]) -> Result<RemoteWeights> {
     })
 }
 
+/// Bytes of a control message: tag, schema version, sequence, mode, stop.
+const CONTROL_BYTES: usize = 4 + 4 + 8 + 4 + 4;
+
 /// The control state as one message.
 pub fn encode_control(control: &Control) -> Vec<u8> {
-    let mut w = Writer::new(CONTROL_TAG, 16);
+    let mut w = Writer::new(CONTROL_TAG, CONTROL_BYTES - 8);
     w.u64(control.sequence).u32(control.mode).u32(control.stop);
     w.0
 }
 
-/// The control state read back from [`encode_control`]'s bytes, its mode checked.
+/// The control state read back from [`encode_control`]'s bytes, its length and mode checked.
 pub fn decode_control(bytes: &[u8]) -> Result<Control> {
     let mut r = Reader::open("remote control", CONTROL_TAG, bytes)?;
     let control = Control {
@@ -259,6 +274,7 @@ pub fn decode_control(bytes: &[u8]) -> Result<Control> {
         stop: r.u32("stop")?,
         _reserved: 0,
     };
+    r.finish(CONTROL_BYTES)?;
     control.mode()?;
     Ok(control)
 }

@@ -83,6 +83,17 @@ fn damaged_messages_are_refused_naming_what_is_wrong() {
         decode_weights(&weights),
         Err(Error::PayloadLength { .. })
     ));
+    // A control state with bytes after its last field.
+    let mut longer = encode_control(&Control::new(1, Mode::Train, false));
+    longer.push(0);
+    assert!(matches!(
+        decode_control(&longer),
+        Err(Error::PayloadLength {
+            found: 25,
+            expected: 24,
+            ..
+        })
+    ));
     // A control state with an unknown mode.
     let mut control = encode_control(&Control::new(1, Mode::Train, false));
     let mode_at = 8 + 8;
