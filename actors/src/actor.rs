@@ -264,7 +264,7 @@ fn wait(
     }
 }
 
-/// Loads the newest weights if any arrived, and the curriculum level they are collected at;
+/// Loads the newest weights if any arrived, and the curriculum level they start episodes at;
 /// returns their version.
 fn take_weights(
     subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, [f32], WeightsHeader>,

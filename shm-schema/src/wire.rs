@@ -188,8 +188,8 @@ pub fn decode_chunk(bytes: &[u8]) -> Result<(ChunkEnvelope, ChunkHeader, Aligned
     Ok((envelope, header, AlignedBytes::copy_of(r.bytes)))
 }
 
-/// Policy weights as one message: the version, the level its chunks are collected at, then the
-/// parameters and the normalizer state.
+/// Policy weights as one message: the version, the curriculum level the episodes started under
+/// it start at, then the parameters and the normalizer state.
 pub fn encode_weights(
     policy_version: u64,
     level: u32,

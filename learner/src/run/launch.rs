@@ -184,8 +184,8 @@ pub fn start_actors(
     })?)
 }
 
-/// Sends `net`'s parameters as policy `version`, with the value normalizer's section, its chunks
-/// to be collected at curriculum `level`.
+/// Sends `net`'s parameters as policy `version`, with the value normalizer's section and the
+/// curriculum `level` the episodes started under it start at.
 pub fn publish_network(
     transport: &mut Transport,
     version: u64,

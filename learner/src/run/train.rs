@@ -274,7 +274,7 @@ impl Trainer {
         )
     }
 
-    /// Sends the current weights, their chunks to be collected at the curriculum's level.
+    /// Sends the current weights, with the curriculum's level for the episodes they start.
     fn publish(&self, transport: &mut Transport) -> anyhow::Result<()> {
         publish_network(
             transport,
@@ -353,7 +353,7 @@ impl Trainer {
                 self.agent_steps += env_steps * agents;
 
                 // The curriculum decides before the new weights go out: they carry the level
-                // their chunks are collected at.
+                // the episodes started under them start at.
                 let level = self.curriculum.level;
                 let at_level: Vec<EpisodeRecord> = records
                     .iter()
