@@ -1,6 +1,6 @@
 //! Policy weights, learner → actors: a version, the curriculum level the episodes started under
-//! it start at, and the parameters as one flat f32 blob, latest only (the service keeps a history of 1,
-//! so an actor that starts late still gets the newest).
+//! it start at, and the parameters as one flat f32 blob, latest only (the service keeps a
+//! history of 1, so an actor that starts late still gets the newest).
 //!
 //! The level travels with the weights, not in a message of its own, so that a version and its
 //! level cannot part: sent apart (the level in the control message), an actor woken by the
