@@ -27,7 +27,7 @@ pub struct TrainArgs {
     /// Where the run writes config.toml, metrics.jsonl and its checkpoint.
     #[arg(long, default_value = "runs/train", conflicts_with = "resume")]
     pub run_dir: PathBuf,
-    /// Stop after this many env steps (default 4 M; with --resume: a new budget for the run).
+    /// Stop after this many env steps (default 5 M; with --resume: a new budget for the run).
     #[arg(long, value_parser = parse_steps)]
     pub total_env_steps: Option<u64>,
     /// Curriculum level to start at (0–4).

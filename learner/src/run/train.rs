@@ -39,9 +39,10 @@ use crate::run::metrics::{EpisodeMetrics, IterationMetrics, MetricsWriter};
 use crate::run::transport::{ActorCounts, Transport, TransportError, TransportStats};
 
 /// The default budget of `relform train`: what the default recipe needs to go through the
-/// curriculum (level 4 at 2.3 M env steps, then its learning rate falls to 0 there;
-/// docs/RESULTS.md, "Main job").
-pub const DEFAULT_TOTAL_ENV_STEPS: u64 = 4_000_000;
+/// curriculum and learn its last level, where its learning rate falls to 0 (with 4 M env steps
+/// level 4 stayed under the floor's 95 % collision-free on 100-episode sets;
+/// docs/experiments/main-job.md).
+pub const DEFAULT_TOTAL_ENV_STEPS: u64 = 5_000_000;
 /// The default checkpoint cadence, in iterations.
 pub const DEFAULT_CHECKPOINT_EVERY: u64 = 10;
 
