@@ -114,6 +114,19 @@ fn a_tiny_run_learns_to_hold_the_formation_then_eval_render_and_plot_use_it() {
     for png in out.lines() {
         assert!(std::fs::read(png).unwrap().starts_with(b"\x89PNG"), "{png}");
     }
+    let groups = dir.join("groups.png");
+    let mut group = std::ffi::OsString::from("tiny=");
+    group.push(&run);
+    stdout_of(
+        &relform()
+            .args(["plot", "--group"])
+            .arg(&group)
+            .arg("--out")
+            .arg(&groups)
+            .output()
+            .unwrap(),
+    );
+    assert!(std::fs::read(&groups).unwrap().starts_with(b"\x89PNG"));
 
     // Fine-tuning starts from the run's networks: after one iteration that trains only the
     // critic, the new run's policy drives the same episodes exactly as the run's.

@@ -9,6 +9,8 @@
 //!   skipped.
 //! - [`plot_comparison`]: controllers side by side (`relform eval --plot`, the paper's Fig. 4):
 //!   mean E/G and navigation reward against the episode step.
+//! - [`plot_groups`]: several groups of runs (the training seeds of each setting) against env
+//!   steps, each group's mean and range (`relform plot --group`, the paper's Fig. 5b).
 //! - [`plot_adaptation`]: mean E/G against the step through disconnections (`relform eval
 //!   --scenario adaptation --plot`, the paper's Fig. 5a), the events and the threshold marked.
 
@@ -51,6 +53,7 @@ struct Point {
 }
 
 /// How a chart picks its y range.
+#[derive(Clone, Copy)]
 enum YRange {
     /// Exactly this range.
     Fixed(f64, f64),
@@ -69,6 +72,9 @@ struct Chart {
     y_range: YRange,
     legend: SeriesLabelPosition,
     series: Vec<(String, Vec<(f64, f64)>)>,
+    /// Per series, in its order, the `(x, low, high)` range shaded under its line; empty for
+    /// none.
+    bands: Vec<Vec<(f64, f64, f64)>>,
 }
 
 /// Reads `metrics_path` and writes `formation_error.png`, `rewards.png`, `curriculum.png`,
@@ -110,6 +116,7 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
                 y_label: "E/G",
                 y_range: YRange::FromZero(0.05),
                 legend: SeriesLabelPosition::UpperRight,
+                bands: Vec::new(),
                 series: vec![
                     series("mean", |p| p.formation_error_mean),
                     series("second half", |p| p.formation_error_second_half),
@@ -125,6 +132,7 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
                 y_label: "return",
                 y_range: YRange::Data,
                 legend: SeriesLabelPosition::LowerRight,
+                bands: Vec::new(),
                 series: vec![
                     series("total", |p| p.episode_return),
                     series("formation", |p| p.return_form),
@@ -141,6 +149,7 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
                 y_label: "level",
                 y_range: YRange::Levels(4),
                 legend: SeriesLabelPosition::LowerRight,
+                bands: Vec::new(),
                 series: vec![("level".into(), level_steps.collect())],
             },
         ),
@@ -152,6 +161,7 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
                 y_label: "fraction of episodes",
                 y_range: YRange::Fixed(0.0, 1.0),
                 legend: SeriesLabelPosition::LowerRight,
+                bands: Vec::new(),
                 series: vec![
                     series("collision-free", |p| p.collision_free_rate),
                     series("arrived", |p| p.arrival_rate),
@@ -166,6 +176,7 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
                 y_label: "loss",
                 y_range: YRange::Data,
                 legend: SeriesLabelPosition::UpperRight,
+                bands: Vec::new(),
                 series: vec![
                     series("policy loss", |p| p.policy_loss),
                     series("value loss", |p| p.value_loss),
@@ -190,6 +201,209 @@ pub fn plot_run(metrics_path: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
             Ok(path)
         })
         .collect()
+}
+
+/// Runs drawn as one curve by [`plot_groups`]: the training seeds of one setting.
+#[derive(Debug, Clone)]
+pub struct RunGroup {
+    pub name: String,
+    pub run_dirs: Vec<PathBuf>,
+}
+
+/// How many bins [`plot_groups`] divides the env-step axis into.
+const GROUP_BINS: u64 = 100;
+
+/// The share of the env-step axis [`plot_groups`] leaves out of its y ranges: the first bins'
+/// returns (−400 from a random policy) and errors would squash the rest of the curves, which
+/// run off the top there instead.
+const GROUP_WARMUP: f64 = 0.1;
+
+/// `chart`'s y range over its bands from `x_from` on, for the ranges that follow the data;
+/// others as they are.
+fn late_range(chart: &Chart, x_from: f64) -> YRange {
+    let (low, high) = chart
+        .bands
+        .iter()
+        .flatten()
+        .filter(|&&(x, _, _)| x >= x_from)
+        .fold(
+            (f64::INFINITY, f64::NEG_INFINITY),
+            |(lo, hi), &(_, low, high)| (lo.min(low), hi.max(high)),
+        );
+    match chart.y_range {
+        _ if low > high => chart.y_range,
+        YRange::FromZero(at_least) => YRange::Fixed(0.0, (high * 1.05).max(at_least)),
+        YRange::Data => {
+            let (low, high) = with_margin(low, high);
+            YRange::Fixed(low, high)
+        }
+        fixed => fixed,
+    }
+}
+
+/// One bin of a group's curve: the bin's centre, and the mean, lowest and highest of its runs'
+/// bin averages.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Band {
+    x: f64,
+    mean: f64,
+    low: f64,
+    high: f64,
+}
+
+/// One metric over a group of runs, each run's `(env steps, value)` points: every run's values
+/// averaged within bins of `width` env steps, then, per bin, the mean and the range over the
+/// runs with a value in it. Bins no run has a value in are left out.
+fn group_curve(runs: &[Vec<(f64, f64)>], width: f64) -> Vec<Band> {
+    let bin_of = |x: f64| (x / width).floor() as usize;
+    let bins = runs
+        .iter()
+        .flatten()
+        .map(|&(x, _)| bin_of(x) + 1)
+        .max()
+        .unwrap_or(0);
+    let run_means: Vec<Vec<Option<f64>>> = runs
+        .iter()
+        .map(|points| {
+            let mut sums = vec![(0.0, 0usize); bins];
+            for &(x, y) in points {
+                let (sum, count) = &mut sums[bin_of(x)];
+                *sum += y;
+                *count += 1;
+            }
+            sums.into_iter()
+                .map(|(sum, count)| (count > 0).then(|| sum / count as f64))
+                .collect()
+        })
+        .collect();
+    (0..bins)
+        .filter_map(|bin| {
+            let values: Vec<f64> = run_means.iter().filter_map(|means| means[bin]).collect();
+            (!values.is_empty()).then(|| Band {
+                x: (bin as f64 + 0.5) * width,
+                mean: values.iter().sum::<f64>() / values.len() as f64,
+                low: values.iter().copied().fold(f64::INFINITY, f64::min),
+                high: values.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            })
+        })
+        .collect()
+}
+
+/// Writes one PNG of four charts — episode return, collision-free rate, second-half E/G and
+/// curriculum level against env steps — with one line per group: the mean over its runs of
+/// each run's averages in 100 bins of env steps, its runs' range shaded (`relform plot
+/// --group`, the paper's Fig. 5b when the groups are the curriculum and level 4 directly).
+pub fn plot_groups(groups: &[RunGroup], path: &Path) -> Result<()> {
+    prepare_figure(groups.len(), "a group plot", path)?;
+    let mut runs = Vec::with_capacity(groups.len());
+    for group in groups {
+        if group.run_dirs.is_empty() {
+            bail!("group {:?} names no run directory", group.name);
+        }
+        let points = group
+            .run_dirs
+            .iter()
+            .map(|dir| {
+                let points = read_points(&dir.join("metrics.jsonl"))?;
+                if points.is_empty() {
+                    bail!("{}: the run has no metrics yet", dir.display());
+                }
+                Ok(points)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        runs.push(points);
+    }
+    let last_step = runs
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|p| p.env_steps)
+        .max()
+        .unwrap_or(0);
+    let width = (last_step / GROUP_BINS).max(1) as f64;
+    let chart = |caption, y_label, y_range, legend, field: fn(&Point) -> Option<f64>| {
+        let curves: Vec<Vec<Band>> = runs
+            .iter()
+            .map(|group_runs| {
+                let values: Vec<Vec<(f64, f64)>> = group_runs
+                    .iter()
+                    .map(|points| {
+                        points
+                            .iter()
+                            .filter_map(|p| {
+                                Some((p.env_steps as f64, field(p).filter(|v| v.is_finite())?))
+                            })
+                            .collect()
+                    })
+                    .collect();
+                group_curve(&values, width)
+            })
+            .collect();
+        let chart = Chart {
+            caption,
+            x_label: "env steps",
+            y_label,
+            y_range,
+            legend,
+            series: groups
+                .iter()
+                .zip(&curves)
+                .map(|(group, curve)| {
+                    let label = match group.run_dirs.len() {
+                        1 => format!("{} (1 run)", group.name),
+                        runs => format!("{} ({runs} runs)", group.name),
+                    };
+                    (label, curve.iter().map(|b| (b.x, b.mean)).collect())
+                })
+                .collect(),
+            bands: curves
+                .iter()
+                .map(|curve| curve.iter().map(|b| (b.x, b.low, b.high)).collect())
+                .collect(),
+        };
+        Chart {
+            y_range: late_range(&chart, GROUP_WARMUP * last_step as f64),
+            ..chart
+        }
+    };
+    let charts = [
+        chart(
+            "Episode return",
+            "return",
+            YRange::Data,
+            SeriesLabelPosition::LowerRight,
+            |p| p.episode_return,
+        ),
+        chart(
+            "Collision-free episodes",
+            "fraction of episodes",
+            YRange::Fixed(0.0, 1.0),
+            SeriesLabelPosition::LowerRight,
+            |p| p.collision_free_rate,
+        ),
+        chart(
+            "Normalized formation error, second half",
+            "E/G",
+            YRange::FromZero(0.05),
+            SeriesLabelPosition::UpperRight,
+            |p| p.formation_error_second_half,
+        ),
+        chart(
+            "Curriculum level",
+            "level",
+            YRange::Levels(4),
+            SeriesLabelPosition::LowerRight,
+            |p| Some(p.level as f64),
+        ),
+    ];
+    let x_range = padded(0.0, last_step as f64);
+    let root = BitMapBackend::new(path, (2 * SIZE.0, 2 * SIZE.1)).into_drawing_area();
+    for (area, chart) in root.split_evenly((2, 2)).iter().zip(&charts) {
+        draw(area, chart, x_range, &Marks::default())
+            .with_context(|| format!("cannot draw {}", path.display()))?;
+    }
+    root.present()
+        .map_err(|e| anyhow!("cannot write the PNG {}: {e}", path.display()))
 }
 
 /// One controller's curves for [`plot_comparison`]: the mean over episodes at each step.
@@ -224,6 +438,7 @@ pub fn plot_comparison(curves: &[ComparisonCurves], path: &Path) -> Result<()> {
             y_label: "E/G",
             y_range: YRange::FromZero(0.05),
             legend: SeriesLabelPosition::UpperRight,
+            bands: Vec::new(),
             series: curves
                 .iter()
                 .map(|c| (c.name.clone(), indexed(&c.formation_error)))
@@ -235,6 +450,7 @@ pub fn plot_comparison(curves: &[ComparisonCurves], path: &Path) -> Result<()> {
             y_label: "progress toward the destination (m/s)",
             y_range: YRange::Data,
             legend: SeriesLabelPosition::LowerRight,
+            bands: Vec::new(),
             series: curves
                 .iter()
                 .map(|c| (c.name.clone(), indexed(&c.progress)))
@@ -270,6 +486,7 @@ pub fn plot_adaptation(
         y_label: "E/G (mean over episodes)",
         y_range: YRange::FromZero(2.0 * threshold),
         legend: SeriesLabelPosition::UpperRight,
+        bands: Vec::new(),
         series: curves
             .iter()
             .map(|c| {
@@ -348,10 +565,15 @@ fn padded(low: f64, high: f64) -> (f64, f64) {
 }
 
 fn y_range(chart: &Chart) -> (f64, f64) {
-    let values = chart
+    let lines = chart
         .series
         .iter()
         .flat_map(|(_, points)| points.iter().map(|&(_, y)| y));
+    let bands = chart
+        .bands
+        .iter()
+        .flat_map(|band| band.iter().flat_map(|&(_, low, high)| [low, high]));
+    let values = lines.chain(bands);
     let (min, max) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), y| {
         (lo.min(y), hi.max(y))
     });
@@ -360,12 +582,15 @@ fn y_range(chart: &Chart) -> (f64, f64) {
         YRange::Levels(top) => (0.0, f64::from(top)),
         YRange::FromZero(at_least) => (0.0, (max * 1.05).max(at_least)),
         YRange::Data if min > max => (0.0, 1.0),
-        YRange::Data => {
-            let (low, high) = padded(min, max);
-            let margin = (high - low) * 0.05;
-            (low - margin, high + margin)
-        }
+        YRange::Data => with_margin(min, max),
     }
+}
+
+/// `(low, high)` [`padded`], then widened by 5 % on each side.
+fn with_margin(low: f64, high: f64) -> (f64, f64) {
+    let (low, high) = padded(low, high);
+    let margin = (high - low) * 0.05;
+    (low - margin, high + margin)
 }
 
 /// An env-step count as "250k" or "1.5M" when the axis reaches `axis_max`, without float noise.
@@ -411,6 +636,16 @@ fn draw(
     }
     mesh.draw()
         .map_err(|e| anyhow!("cannot draw the axes: {e}"))?;
+    for (band, color) in chart.bands.iter().zip(COLORS) {
+        let upper = band.iter().map(|&(x, _, high)| (x, high));
+        let lower = band.iter().rev().map(|&(x, low, _)| (x, low));
+        context
+            .draw_series(std::iter::once(Polygon::new(
+                upper.chain(lower).collect::<Vec<_>>(),
+                color.mix(0.2).filled(),
+            )))
+            .map_err(|e| anyhow!("cannot shade a range: {e}"))?;
+    }
     let drawn = chart
         .series
         .iter()
@@ -475,8 +710,13 @@ mod tests {
         .replace('\n', "")
     }
 
-    /// Checks the PNG signature and the IHDR width and height.
+    /// Checks the PNG signature and the IHDR width and height against [`SIZE`].
     fn assert_png(path: &Path) {
+        assert_png_size(path, SIZE);
+    }
+
+    /// Checks the PNG signature and the IHDR width and height.
+    fn assert_png_size(path: &Path, size: (u32, u32)) {
         let bytes = std::fs::read(path).expect("read png");
         assert!(bytes.len() > 24, "{} is too short", path.display());
         assert_eq!(
@@ -488,7 +728,7 @@ mod tests {
         assert_eq!(&bytes[12..16], b"IHDR");
         let width = u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]);
         let height = u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]);
-        assert_eq!((width, height), SIZE, "{} size", path.display());
+        assert_eq!((width, height), size, "{} size", path.display());
     }
 
     /// Writes `lines` as a metrics file in a fresh temp dir and plots it.
@@ -557,6 +797,90 @@ mod tests {
         ];
         let paths = plot_lines("torn", &lines).expect("plots without the torn line");
         paths.iter().for_each(|path| assert_png(path));
+    }
+
+    #[test]
+    fn group_curve_averages_bins_then_runs() {
+        // Bins of 10 env steps. Run a: bin 0 holds 1 and 3 (mean 2), bin 2 holds 6. Run b: bin 0
+        // holds 4, bin 1 holds 5; nothing from either run falls in bin 3 or later.
+        let a = vec![(0.0, 1.0), (9.0, 3.0), (25.0, 6.0)];
+        let b = vec![(5.0, 4.0), (10.0, 5.0)];
+        let band = |x, mean, low, high| Band { x, mean, low, high };
+        assert_eq!(
+            group_curve(&[a, b], 10.0),
+            [
+                band(5.0, 3.0, 2.0, 4.0),
+                band(15.0, 5.0, 5.0, 5.0),
+                band(25.0, 6.0, 6.0, 6.0),
+            ]
+        );
+        assert_eq!(group_curve(&[vec![], vec![]], 10.0), []);
+    }
+
+    #[test]
+    fn groups_draw_one_figure_of_four_charts() {
+        let dir = std::env::temp_dir().join(format!("relform-plot-{}-groups", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let run = |name: &str, lines: &[String]| {
+            let run = dir.join(name);
+            std::fs::create_dir_all(&run).expect("create run dir");
+            std::fs::write(run.join("metrics.jsonl"), lines.join("\n")).expect("write metrics");
+            run
+        };
+        let curriculum = RunGroup {
+            name: "curriculum".into(),
+            run_dirs: vec![
+                run(
+                    "c0",
+                    &[
+                        line(0, 0, Some(0.4), Some(0.5)),
+                        line(2_000_000, 4, Some(0.1), Some(0.9)),
+                    ],
+                ),
+                run(
+                    "c1",
+                    &[
+                        line(0, 0, None, None),
+                        line(1_000_000, 2, Some(0.2), Some(0.8)),
+                    ],
+                ),
+            ],
+        };
+        let direct = RunGroup {
+            name: "level 4".into(),
+            run_dirs: vec![run(
+                "d0",
+                &[
+                    line(0, 4, Some(0.5), Some(0.1)),
+                    line(2_000_000, 4, Some(0.3), Some(0.6)),
+                ],
+            )],
+        };
+        let path = dir.join("groups.png");
+        plot_groups(&[curriculum, direct], &path).expect("plot groups");
+        assert_png_size(&path, (2 * SIZE.0, 2 * SIZE.1));
+
+        let empty = RunGroup {
+            name: "none".into(),
+            run_dirs: vec![],
+        };
+        let message = format!(
+            "{:#}",
+            plot_groups(&[empty], &path).expect_err("empty group")
+        );
+        assert!(
+            message.contains("\"none\" names no run directory"),
+            "{message}"
+        );
+        let missing = RunGroup {
+            name: "gone".into(),
+            run_dirs: vec![dir.join("absent")],
+        };
+        let message = format!(
+            "{:#}",
+            plot_groups(&[missing], &path).expect_err("missing run")
+        );
+        assert!(message.contains("absent/metrics.jsonl"), "{message}");
     }
 
     #[test]
