@@ -215,7 +215,7 @@ const GROUP_BINS: u64 = 100;
 
 /// The share of the env-step axis [`plot_groups`] leaves out of its y ranges: the first bins'
 /// returns (−400 from a random policy) and errors would squash the rest of the curves, which
-/// run off the top there instead.
+/// leave the chart there instead ([`clip_polyline`], [`clip_polygon`]).
 const GROUP_WARMUP: f64 = 0.1;
 
 /// `chart`'s y range over its bands from `x_from` on, for the ranges that follow the data;
@@ -593,6 +593,90 @@ fn with_margin(low: f64, high: f64) -> (f64, f64) {
     (low - margin, high + margin)
 }
 
+/// The parts of the line through `points` whose y lies within `low..=high`, cut where the line
+/// crosses either edge. By hand because plotters draws a point outside the chart on its edge
+/// (plotters-rs/plotters#429), which would show a value the data does not have.
+fn clip_polyline(points: &[(f64, f64)], low: f64, high: f64) -> Vec<Vec<(f64, f64)>> {
+    let inside = |y: f64| (low..=high).contains(&y);
+    let mut pieces: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut open = false; // whether the last piece ends at the previous point
+    if let Some(&first) = points.first().filter(|&&(_, y)| inside(y)) {
+        pieces.push(vec![first]);
+        open = true;
+    }
+    for pair in points.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let Some((from, to)) = clip_segment(a, b, low, high) else {
+            open = false;
+            continue;
+        };
+        match pieces.last_mut() {
+            Some(piece) if open && from == a => piece.push(to),
+            _ => pieces.push(if from == to {
+                vec![from]
+            } else {
+                vec![from, to]
+            }),
+        }
+        open = to == b;
+    }
+    pieces
+}
+
+/// The part of the segment from `a` to `b` whose y lies within `low..=high`, if any.
+fn clip_segment(
+    a: (f64, f64),
+    b: (f64, f64),
+    low: f64,
+    high: f64,
+) -> Option<((f64, f64), (f64, f64))> {
+    let dy = b.1 - a.1;
+    let (t_from, t_to) = if dy == 0.0 {
+        if !(low..=high).contains(&a.1) {
+            return None;
+        }
+        (0.0, 1.0)
+    } else {
+        let (t_low, t_high) = ((low - a.1) / dy, (high - a.1) / dy);
+        (t_low.min(t_high).max(0.0), t_low.max(t_high).min(1.0))
+    };
+    if t_from > t_to {
+        return None;
+    }
+    let at = |t: f64| match t {
+        0.0 => a,
+        1.0 => b,
+        t => (a.0 + t * (b.0 - a.0), a.1 + t * dy),
+    };
+    Some((at(t_from), at(t_to)))
+}
+
+/// `polygon` cut to the band `low..=high` of y (Sutherland–Hodgman against its two edges); by
+/// hand for the reason [`clip_polyline`] gives.
+fn clip_polygon(polygon: &[(f64, f64)], low: f64, high: f64) -> Vec<(f64, f64)> {
+    let above = clip_to_edge(polygon, low, |y| y >= low);
+    clip_to_edge(&above, high, |y| y <= high)
+}
+
+/// `polygon` cut by the line y = `edge`, keeping the side where `keeps(y)`.
+fn clip_to_edge(polygon: &[(f64, f64)], edge: f64, keeps: impl Fn(f64) -> bool) -> Vec<(f64, f64)> {
+    let crossing = |a: (f64, f64), b: (f64, f64)| {
+        let t = (edge - a.1) / (b.1 - a.1);
+        (a.0 + t * (b.0 - a.0), edge)
+    };
+    let mut kept = Vec::with_capacity(polygon.len() + 2);
+    for (i, &b) in polygon.iter().enumerate() {
+        let a = polygon[(i + polygon.len() - 1) % polygon.len()];
+        match (keeps(a.1), keeps(b.1)) {
+            (true, true) => kept.push(b),
+            (true, false) => kept.push(crossing(a, b)),
+            (false, true) => kept.extend([crossing(a, b), b]),
+            (false, false) => {}
+        }
+    }
+    kept
+}
+
 /// An env-step count as "250k" or "1.5M" when the axis reaches `axis_max`, without float noise.
 fn step_label(steps: f64, axis_max: f64) -> String {
     let (unit, suffix) = match axis_max {
@@ -639,12 +723,15 @@ fn draw(
     for (band, color) in chart.bands.iter().zip(COLORS) {
         let upper = band.iter().map(|&(x, _, high)| (x, high));
         let lower = band.iter().rev().map(|&(x, low, _)| (x, low));
-        context
-            .draw_series(std::iter::once(Polygon::new(
-                upper.chain(lower).collect::<Vec<_>>(),
-                color.mix(0.2).filled(),
-            )))
-            .map_err(|e| anyhow!("cannot shade a range: {e}"))?;
+        let shaded = clip_polygon(&upper.chain(lower).collect::<Vec<_>>(), y_low, y_high);
+        if shaded.len() >= 3 {
+            context
+                .draw_series(std::iter::once(Polygon::new(
+                    shaded,
+                    color.mix(0.2).filled(),
+                )))
+                .map_err(|e| anyhow!("cannot shade a range: {e}"))?;
+        }
     }
     let drawn = chart
         .series
@@ -653,15 +740,22 @@ fn draw(
         .filter(|((_, points), _)| !points.is_empty());
     let mut labelled = 0;
     for ((label, points), color) in drawn {
-        context
-            .draw_series(
-                LineSeries::new(points.iter().copied(), color.stroke_width(2))
-                    // A lone point makes no line; mark it.
-                    .point_size(if points.len() == 1 { 4 } else { 0 }),
-            )
-            .map_err(|e| anyhow!("cannot draw the {label} series: {e}"))?
-            .label(label.as_str())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], color.stroke_width(2)));
+        let pieces = clip_polyline(points, y_low, y_high);
+        if pieces.is_empty() {
+            continue;
+        }
+        // A series of one point makes no line; mark it.
+        let point_size = if points.len() == 1 { 4 } else { 0 };
+        for (i, piece) in pieces.into_iter().enumerate() {
+            let drawn = context
+                .draw_series(LineSeries::new(piece, color.stroke_width(2)).point_size(point_size))
+                .map_err(|e| anyhow!("cannot draw the {label} series: {e}"))?;
+            if i == 0 {
+                drawn.label(label.as_str()).legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 24, y)], color.stroke_width(2))
+                });
+            }
+        }
         labelled += 1;
     }
     let dashed = |from: (f64, f64), to: (f64, f64)| {
@@ -693,6 +787,53 @@ fn draw(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A polygon's area by the shoelace formula.
+    fn area(polygon: &[(f64, f64)]) -> f64 {
+        let twice: f64 = (0..polygon.len())
+            .map(|i| {
+                let (a, b) = (polygon[i], polygon[(i + 1) % polygon.len()]);
+                a.0 * b.1 - b.0 * a.1
+            })
+            .sum();
+        twice.abs() / 2.0
+    }
+
+    #[test]
+    fn lines_are_cut_where_they_leave_the_range() {
+        // A tent from 0 up to 2 and back, seen through 0..=1: two pieces, cut at y = 1.
+        let tent = [(0.0, 0.0), (1.0, 2.0), (2.0, 0.0)];
+        assert_eq!(
+            clip_polyline(&tent, 0.0, 1.0),
+            vec![vec![(0.0, 0.0), (0.5, 1.0)], vec![(1.5, 1.0), (2.0, 0.0)]]
+        );
+        // Entirely inside: unchanged; entirely outside: nothing.
+        assert_eq!(clip_polyline(&tent, -1.0, 3.0), vec![tent.to_vec()]);
+        assert!(clip_polyline(&tent, 5.0, 6.0).is_empty());
+        // A line from far below (a random policy's return) into the range starts at its edge.
+        let rising = [(0.0, -400.0), (1.0, -400.0), (2.0, 0.0), (3.0, 40.0)];
+        assert_eq!(
+            clip_polyline(&rising, -200.0, 50.0),
+            vec![vec![(1.5, -200.0), (2.0, 0.0), (3.0, 40.0)]]
+        );
+    }
+
+    #[test]
+    fn shaded_ranges_are_cut_to_the_chart() {
+        // A 2 × 2 square seen through the band 0.5..=1.5 keeps a 2 × 1 rectangle.
+        let square = [(0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0)];
+        let cut = clip_polygon(&square, 0.5, 1.5);
+        assert!((area(&cut) - 2.0).abs() < 1e-12, "{cut:?}");
+        assert!(
+            cut.iter().all(|&(_, y)| (0.5..=1.5).contains(&y)),
+            "{cut:?}"
+        );
+        // A triangle with its apex above the band: the trapezoid under the cut.
+        let triangle = [(0.0, 0.0), (2.0, 0.0), (1.0, 2.0)];
+        let cut = clip_polygon(&triangle, 0.0, 1.0);
+        assert!((area(&cut) - 1.5).abs() < 1e-12, "{cut:?}");
+        assert!(clip_polygon(&triangle, 3.0, 4.0).is_empty());
+    }
 
     /// One metrics line; the returns follow the error, both rates are `rate`.
     fn line(steps: u64, level: usize, error: Option<f64>, rate: Option<f64>) -> String {
