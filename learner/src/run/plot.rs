@@ -597,28 +597,25 @@ fn with_margin(low: f64, high: f64) -> (f64, f64) {
 /// crosses either edge. By hand because plotters draws a point outside the chart on its edge
 /// (plotters-rs/plotters#429), which would show a value the data does not have.
 fn clip_polyline(points: &[(f64, f64)], low: f64, high: f64) -> Vec<Vec<(f64, f64)>> {
-    let inside = |y: f64| (low..=high).contains(&y);
     let mut pieces: Vec<Vec<(f64, f64)>> = Vec::new();
-    let mut open = false; // whether the last piece ends at the previous point
-    if let Some(&first) = points.first().filter(|&&(_, y)| inside(y)) {
+    if let Some(&first) = points.first().filter(|&&(_, y)| (low..=high).contains(&y)) {
         pieces.push(vec![first]);
-        open = true;
     }
     for pair in points.windows(2) {
-        let (a, b) = (pair[0], pair[1]);
-        let Some((from, to)) = clip_segment(a, b, low, high) else {
-            open = false;
+        let Some((from, to)) = clip_segment(pair[0], pair[1], low, high) else {
             continue;
         };
+        // A segment that starts where the last piece ends goes on with it ([`clip_segment`]
+        // returns the endpoints it keeps exactly).
         match pieces.last_mut() {
-            Some(piece) if open && from == a => piece.push(to),
-            _ => pieces.push(if from == to {
-                vec![from]
-            } else {
-                vec![from, to]
-            }),
+            Some(piece) if piece.last() == Some(&from) => {
+                if to != from {
+                    piece.push(to);
+                }
+            }
+            _ if from == to => pieces.push(vec![from]),
+            _ => pieces.push(vec![from, to]),
         }
-        open = to == b;
     }
     pieces
 }
@@ -643,6 +640,7 @@ fn clip_segment(
     if t_from > t_to {
         return None;
     }
+    // The endpoints themselves where kept, so that pieces join exactly (`clip_polyline`).
     let at = |t: f64| match t {
         0.0 => a,
         1.0 => b,
@@ -733,13 +731,8 @@ fn draw(
                 .map_err(|e| anyhow!("cannot shade a range: {e}"))?;
         }
     }
-    let drawn = chart
-        .series
-        .iter()
-        .zip(COLORS)
-        .filter(|((_, points), _)| !points.is_empty());
     let mut labelled = 0;
-    for ((label, points), color) in drawn {
+    for ((label, points), color) in chart.series.iter().zip(COLORS) {
         let pieces = clip_polyline(points, y_low, y_high);
         if pieces.is_empty() {
             continue;
