@@ -16,7 +16,7 @@ cd "$(dirname "$0")/.."
 
 seeds="${SEEDS:-0 1 2 3 4}"
 agents="${AGENTS:-4}"
-all_variants="recipe no-team-destination alpha-5 no-cruise linear-penalty team-formation-credit team-navigation-credit one-minibatch constant-lr reference-lr"
+all_variants="recipe by-index no-team-destination alpha-5 no-cruise linear-penalty team-formation-credit team-navigation-credit one-minibatch constant-lr reference-lr"
 variants="${VARIANTS:-$all_variants}"
 out="${1:-runs/ablation}"
 mkdir -p "$out"
@@ -29,6 +29,7 @@ relform="${RELFORM:-${CARGO_TARGET_DIR:-target}/release/relform}"
 change() {
   case "$1" in
     recipe) echo "" ;;
+    by-index) echo 'sim [observation] neighbour_order = "by_index"' ;;
     no-team-destination) echo "sim [observation] team_destination = false" ;;
     alpha-5) echo "sim [reward] alpha = 5.0" ;;
     no-cruise) echo "sim [reward] cruise_fraction = inf" ;;

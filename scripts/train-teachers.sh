@@ -2,7 +2,8 @@
 # Teachers of the adaptation student (paper §III-B): one MAPPO run per team size n = 3,
 # 4, 5 (triangle, square, pentagon of side 4 m, level 0), each in the 5-slot observation layout
 # of configs/teacher-*.toml, so every teacher and the student share one input layout, trained
-# with relform's default recipe for 1 M env steps each (~7-10 min each on the 2-core machine;
+# with relform's default recipe, the neighbours in index order as those presets say, for 1 M env
+# steps each (~7-10 min each on the 2-core machine;
 # the teachers' results: docs/RESULTS.md, formation adaptation). A run that already has a
 # checkpoint is resumed up to its budget instead of started again.
 #

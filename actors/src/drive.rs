@@ -345,24 +345,15 @@ impl VehicleRuntime {
         };
         let destination = checked("destination".into(), &m.destination)?;
         let row = &mut self.obs[self.agent * w..(self.agent + 1) * w];
-        // A policy of packed neighbour order sees the neighbours heard first (as the simulator
-        // lays them out, `sim::config::NeighbourOrder`).
-        let packed = self.neighbour_order == NeighbourOrder::Packed;
-        let mut filled = 0;
         for (k, neighbour) in neighbours.iter().enumerate() {
-            let block = &mut row[layout.neighbour(if packed { filled } else { k })];
+            let block = &mut row[layout.neighbour(k)];
             match neighbour {
-                Some([range, c, s]) => {
-                    block.copy_from_slice(&[*range, *c, *s, 1.0]);
-                    filled += 1;
-                }
-                None if !packed => block.fill(0.0),
-                None => {}
+                Some([range, c, s]) => block.copy_from_slice(&[*range, *c, *s, 1.0]),
+                None => block.fill(0.0),
             }
         }
-        for slot in (if packed { filled } else { m.neighbours.len() })..m.neighbours.len() {
-            row[layout.neighbour(slot)].fill(0.0);
-        }
+        // The policy's order of the neighbours, as the simulator lays them out.
+        layout.arrange_neighbours(row, self.neighbour_order);
         row[layout.destination()].copy_from_slice(&destination);
         layout.write_team_destination(row);
         row[layout.lidar()].copy_from_slice(&lidar_block);
@@ -660,49 +651,56 @@ mod tests {
         masked_returns
     }
 
-    /// A packed policy's runtime, sent messages in index order with gaps (links dropping at
-    /// random), builds the row the packed simulator builds: the same episode by index and packed
-    /// draws the same links, so the two worlds hear the same neighbours.
+    /// The runtime of a policy that reorders its neighbours (packed, nearest first), sent
+    /// messages in index order with gaps (links dropping at random), builds the row that
+    /// policy's simulator builds: the same episode in either order draws the same links, so
+    /// the two worlds hear the same neighbours.
     #[test]
-    fn a_packed_policys_runtime_moves_the_neighbours_heard_up() {
+    fn a_reordering_policys_runtime_lays_out_the_neighbours_as_the_simulator_does() {
         let mut by_index = SimConfig::default();
         by_index.sensing.link_dropout = 0.4;
-        let mut packed = by_index.clone();
-        packed.observation.neighbour_order = NeighbourOrder::Packed;
-        let world_of = |c: &SimConfig| {
-            let params = Arc::new(sim::WorldParams::new(c.clone()).unwrap());
-            World::new(params, 0, 5).unwrap()
-        };
-        let (mut indexed_world, mut packed_world) = (world_of(&by_index), world_of(&packed));
-        let params = Arc::clone(packed_world.params());
-        let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
-        let mut runtime = VehicleRuntime::new(net, &packed, 0, None, Acting::Sample(1)).unwrap();
-        let (mut indexed, mut packed_obs) = (
-            ObservationBuffers::for_world(&indexed_world),
-            ObservationBuffers::for_world(&packed_world),
-        );
-        let w = params.layout.width();
-        let mut gaps = 0;
-        for _ in 0..40 {
-            indexed.observe(&mut indexed_world);
-            packed_obs.observe(&mut packed_world);
-            let message = Message::observed(&indexed_world, &indexed.obs, 0);
-            let heard: Vec<bool> = message.neighbours.iter().map(Option::is_some).collect();
-            gaps += heard.windows(2).any(|p| !p[0] && p[1]) as usize;
-            runtime.observe(&message).unwrap();
-            for (k, (g, e)) in runtime.obs[..w]
-                .iter()
-                .zip(&packed_obs.obs[..w])
-                .enumerate()
-            {
-                assert!((g - e).abs() < 1e-5, "feature {k}: {g} vs {e}");
+        by_index.observation.neighbour_order = NeighbourOrder::ByIndex;
+        for order in [NeighbourOrder::Packed, NeighbourOrder::ByRange] {
+            let mut ordered = by_index.clone();
+            ordered.observation.neighbour_order = order;
+            let world_of = |c: &SimConfig| {
+                let params = Arc::new(sim::WorldParams::new(c.clone()).unwrap());
+                World::new(params, 0, 5).unwrap()
+            };
+            let (mut indexed_world, mut ordered_world) = (world_of(&by_index), world_of(&ordered));
+            let params = Arc::clone(ordered_world.params());
+            let net = ActorCritic::for_scenario(&params, false, 0).unwrap();
+            let mut runtime =
+                VehicleRuntime::new(net, &ordered, 0, None, Acting::Sample(1)).unwrap();
+            let (mut indexed, mut ordered_obs) = (
+                ObservationBuffers::for_world(&indexed_world),
+                ObservationBuffers::for_world(&ordered_world),
+            );
+            let w = params.layout.width();
+            let (mut gaps, mut moved) = (0, 0);
+            for _ in 0..40 {
+                indexed.observe(&mut indexed_world);
+                ordered_obs.observe(&mut ordered_world);
+                let message = Message::observed(&indexed_world, &indexed.obs, 0);
+                let heard: Vec<bool> = message.neighbours.iter().map(Option::is_some).collect();
+                gaps += heard.windows(2).any(|p| !p[0] && p[1]) as usize;
+                runtime.observe(&message).unwrap();
+                moved += (runtime.obs[..w] != indexed.obs[..w]) as usize;
+                for (k, (g, e)) in runtime.obs[..w]
+                    .iter()
+                    .zip(&ordered_obs.obs[..w])
+                    .enumerate()
+                {
+                    assert!((g - e).abs() < 1e-5, "{order:?}, feature {k}: {g} vs {e}");
+                }
+                indexed_world.step(&[1; 4], 0).unwrap();
+                ordered_world.step(&[1; 4], 0).unwrap();
             }
-            indexed_world.step(&[1; 4], 0).unwrap();
-            packed_world.step(&[1; 4], 0).unwrap();
+            assert!(
+                gaps > 0,
+                "no message had a neighbour missing before one heard"
+            );
+            assert!(moved > 0, "{order:?} never moved a neighbour");
         }
-        assert!(
-            gaps > 0,
-            "no message had a neighbour missing before one heard"
-        );
     }
 }

@@ -37,7 +37,9 @@ pub struct SimConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ObservationConfig {
-    /// Which neighbour slot each other agent fills. (default: `by_index`.)
+    /// Which neighbour slot each other agent fills. (default: `by_range`, ours: a policy shared
+    /// by 5 agents holds the pentagon 20 times tighter, docs/experiments/neighbour-order.md; the
+    /// paper's and the MAPPO reference's: `by_index`.)
     pub neighbour_order: NeighbourOrder,
     /// Adds the destination as seen from the team's centroid, which each agent estimates from
     /// the neighbours it hears (`sim::observation`): the way the team's navigation term measures
@@ -63,13 +65,39 @@ impl Default for ObservationConfig {
 pub enum NeighbourOrder {
     /// Agent j always fills the same slot (the other agents in index order); one that is
     /// absent leaves its slot zero, masked.
-    #[default]
     ByIndex,
     /// The neighbours heard fill the first slots, in index order, and the zero slots follow:
     /// a team of n after disconnections looks like a team that started with n, whichever agents
     /// left — the observations teachers trained for n agents saw (by index, without gaps), so a
     /// student distilled from them meets what its teachers labelled (docs/RESULTS.md).
     Packed,
+    /// The neighbours heard fill the first slots nearest first (by the range measured, ties in
+    /// index order), and the zero slots follow: what a slot holds no longer depends on which
+    /// agent is which, so a policy shared by n agents meets one of few orders of its neighbours
+    /// instead of one of (n − 1)! (docs/experiments/neighbour-order.md).
+    #[default]
+    ByRange,
+}
+
+impl NeighbourOrder {
+    /// The name `observation.neighbour_order` gives it in TOML.
+    pub fn name(self) -> &'static str {
+        match self {
+            NeighbourOrder::ByIndex => "by_index",
+            NeighbourOrder::Packed => "packed",
+            NeighbourOrder::ByRange => "by_range",
+        }
+    }
+
+    /// The order in which a team that lost agents looks, to a policy trained in this order, like
+    /// a team that started smaller: packed for one trained by index (a whole team's rows are the
+    /// same by index and packed), its own for the orders that already fill the first slots.
+    pub fn without_gaps(self) -> Self {
+        match self {
+            NeighbourOrder::ByIndex => NeighbourOrder::Packed,
+            packing => packing,
+        }
+    }
 }
 
 /// One vehicle model for both settings: wheelbase L > 0 is an Ackermann car commanded by

@@ -5,12 +5,15 @@
 //!
 //! | offset                 | len            | content                                                    |
 //! |------------------------|----------------|------------------------------------------------------------|
-//! | `neighbour(k)`         | 4 per slot     | other agent k (agents j ≠ i in index order): d_ij, cos θ_ij, sin θ_ij, present |
+//! | `neighbour(k)`         | 4 per slot     | the k-th other agent, nearest first (`observation.neighbour_order`): d_ij, cos θ_ij, sin θ_ij, present |
 //! | `destination()`        | 3              | D_i, cos Θ_i, sin Θ_i                                      |
 //! | `team_destination()`   | 3 (default) or none | the destination seen from the team's centroid: D̄_i, cos Θ̄_i, sin Θ̄_i |
 //! | `lidar()`              | 3              | d_im = min of the scan, cos θ_im, sin θ_im                 |
 //!
-//! Distances are in m, bearings relative to the agent's heading. A slot whose agent is absent
+//! Distances are in m, bearings relative to the agent's heading. The neighbours heard fill the
+//! first slots nearest first by default, so a slot's content does not depend on which agent is
+//! which; by index, agent j ≠ i always fills slot j (or j − 1 past i)
+//! ([`ObsLayout::arrange_neighbours`]). A slot whose agent is absent
 //! (disconnected, beyond the team, or dropped by the link) is all zeros, `present` = 0. A scan
 //! with no return reads (R, 0, 0). An absent agent's whole row is zeros and its active mask 0.
 //!
@@ -118,6 +121,23 @@ impl ObsLayout {
     #[inline]
     pub fn slot_of(i: usize, j: usize) -> usize {
         if j < i { j } else { j - 1 }
+    }
+
+    /// Lays out the neighbour blocks of one observation row, written by index
+    /// ([`ObsLayout::slot_of`], an absent agent's block zero), in `order`: the one place the
+    /// simulator and a deployed vehicle's runtime order what an agent hears.
+    pub fn arrange_neighbours(&self, row: &mut [f32], order: NeighbourOrder) {
+        let (blocks, _) =
+            row[..(self.slots - 1) * NEIGHBOUR_WIDTH].as_chunks_mut::<NEIGHBOUR_WIDTH>();
+        let absent = |block: &[f32; NEIGHBOUR_WIDTH]| block[3] != 1.0;
+        // Both sorts are stable, so blocks that compare equal keep their index order.
+        match order {
+            NeighbourOrder::ByIndex => {}
+            NeighbourOrder::Packed => blocks.sort_by_key(absent),
+            NeighbourOrder::ByRange => {
+                blocks.sort_by(|a, b| absent(a).cmp(&absent(b)).then(a[0].total_cmp(&b[0])))
+            }
+        }
     }
 
     /// The destination block.
@@ -253,7 +273,7 @@ pub(crate) struct ObservationWriter {
     bearing_noise: Option<Normal<f32>>,
     /// Probability that an agent does not hear a given neighbour in a step.
     link_dropout: f32,
-    packed: bool,
+    neighbour_order: NeighbourOrder,
     /// What a scan with no return reads, m.
     lidar_range: f32,
 }
@@ -273,7 +293,7 @@ impl ObservationWriter {
             range_noise: noise(sensing.range_noise_std),
             bearing_noise: noise(sensing.bearing_noise_std),
             link_dropout: sensing.link_dropout,
-            packed: neighbour_order == NeighbourOrder::Packed,
+            neighbour_order,
             lidar_range,
         }
     }
@@ -294,7 +314,6 @@ impl ObservationWriter {
         debug_assert_eq!(obs.len(), slots * w);
         debug_assert_eq!(shared.len(), slots * layout.shared_width());
         debug_assert_eq!(active.len(), slots);
-        let packed = self.packed;
         for i in 0..slots {
             let row = &mut obs[i * w..(i + 1) * w];
             if i >= n || !scene.active[i] {
@@ -333,30 +352,19 @@ impl ObservationWriter {
                 let target = relative(leader.target(i, at), rng);
                 row[layout.destination()].copy_from_slice(&target);
             } else {
-                let mut filled = 0;
                 for j in (0..slots).filter(|&j| j != i) {
-                    let slot = if packed {
-                        filled
-                    } else {
-                        ObsLayout::slot_of(i, j)
-                    };
-                    let block = &mut row[layout.neighbour(slot)];
+                    let block = &mut row[layout.neighbour(ObsLayout::slot_of(i, j))];
                     let heard = j < n
                         && scene.active[j]
                         && !(self.link_dropout > 0.0 && rng.random::<f32>() < self.link_dropout);
                     if heard {
                         let [range, c, s] = relative(scene.centres[j], rng);
                         block.copy_from_slice(&[range, c, s, 1.0]);
-                        filled += 1;
-                    } else if !packed {
+                    } else {
                         block.fill(0.0);
                     }
                 }
-                if packed {
-                    for slot in filled..slots - 1 {
-                        row[layout.neighbour(slot)].fill(0.0);
-                    }
-                }
+                layout.arrange_neighbours(row, self.neighbour_order);
                 let dest = relative(scene.destination, rng);
                 row[layout.destination()].copy_from_slice(&dest);
                 layout.write_team_destination(row);
@@ -401,6 +409,53 @@ impl ObservationWriter {
             for (block, j) in out[w..].chunks_exact_mut(w).zip(others) {
                 block.copy_from_slice(&obs[j * w..(j + 1) * w]);
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Six slots, so five neighbour blocks; agents heard at ranges 3, 1, 1 (slots 1, 2, 4) and
+    /// slots 0 and 3 absent.
+    fn row_by_index(layout: ObsLayout) -> Vec<f32> {
+        let mut row = vec![0.0; layout.width()];
+        for (slot, block) in [
+            (1, [3.0, 1.0, 0.0, 1.0]),
+            (2, [1.0, 0.0, 1.0, 1.0]),
+            (4, [1.0, 0.0, -1.0, 1.0]),
+        ] {
+            row[layout.neighbour(slot)].copy_from_slice(&block);
+        }
+        row[layout.destination()].copy_from_slice(&[7.0, 0.6, 0.8]);
+        row
+    }
+
+    fn blocks(layout: ObsLayout, row: &[f32]) -> Vec<Vec<f32>> {
+        (0..layout.slots() - 1)
+            .map(|k| row[layout.neighbour(k)].to_vec())
+            .collect()
+    }
+
+    #[test]
+    fn each_order_lays_out_the_neighbours_heard_and_leaves_the_rest_of_the_row() {
+        let layout = ObsLayout::new(6, true);
+        let zero = vec![0.0; NEIGHBOUR_WIDTH];
+        let far = vec![3.0, 1.0, 0.0, 1.0];
+        let (left, right) = (vec![1.0, 0.0, 1.0, 1.0], vec![1.0, 0.0, -1.0, 1.0]);
+        for (order, expected) in [
+            (NeighbourOrder::ByIndex, [&zero, &far, &left, &zero, &right]),
+            (NeighbourOrder::Packed, [&far, &left, &right, &zero, &zero]),
+            // Nearest first; the two at 1 m keep their index order.
+            (NeighbourOrder::ByRange, [&left, &right, &far, &zero, &zero]),
+        ] {
+            let mut row = row_by_index(layout);
+            layout.arrange_neighbours(&mut row, order);
+            let expected: Vec<Vec<f32>> = expected.into_iter().cloned().collect();
+            assert_eq!(blocks(layout, &row), expected, "{order:?}");
+            let rest = layout.destination().start;
+            assert_eq!(row[rest..], row_by_index(layout)[rest..], "{order:?}");
         }
     }
 }

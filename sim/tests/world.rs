@@ -20,7 +20,7 @@ fn paper_config() -> SimConfig {
         reward: RewardConfig::paper(),
         observation: ObservationConfig {
             team_destination: false,
-            ..ObservationConfig::default()
+            neighbour_order: sim::config::NeighbourOrder::ByIndex,
         },
         ..SimConfig::default()
     }
@@ -806,6 +806,43 @@ fn packed_neighbours_fill_the_first_slots_whichever_agents_left() {
         by_index[rest..],
         "destination and lidar unchanged"
     );
+}
+
+#[test]
+fn neighbours_by_range_come_nearest_first_whichever_agent_is_which() {
+    // Agent 0 at the origin heading +x; the others at 3 m ahead, 1 m to the left, 2 m behind and
+    // 1 m to the right: nearest first, the two at 1 m in index order.
+    let config = SimConfig {
+        agents: 5,
+        observation: ObservationConfig {
+            neighbour_order: sim::config::NeighbourOrder::ByRange,
+            ..paper_config().observation
+        },
+        ..paper_config()
+    };
+    let p = params(config);
+    let mut world = World::new(Arc::clone(&p), 0, 3).unwrap();
+    let vehicles = [
+        at_rest(0.0, 0.0),
+        at_rest(3.0, 0.0),
+        at_rest(0.0, 1.0),
+        at_rest(-2.0, 0.0),
+        at_rest(0.0, -1.0),
+    ];
+    world.place(&vehicles, &[], [30.0, 0.0]).unwrap();
+    let b = observe(&mut world);
+    let expected = [
+        [1.0, 0.0, 1.0, 1.0],
+        [1.0, 0.0, -1.0, 1.0],
+        [2.0, -1.0, 0.0, 1.0],
+        [3.0, 1.0, 0.0, 1.0],
+    ];
+    for (k, want) in expected.iter().enumerate() {
+        let got = &b.obs[p.layout.neighbour(k)];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "slot {k}: {got:?}, expected {want:?}");
+        }
+    }
 }
 
 #[test]

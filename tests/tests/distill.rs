@@ -189,5 +189,21 @@ fn teachers_that_cannot_share_one_student_are_refused_before_training() {
         too_many.contains("for 3 agents, more than the student's N_max = 2"),
         "{too_many}"
     );
+    // Teachers of the default order (nearest first) cannot label a packed student's rows.
+    let packed = dir.join("student-packed.toml");
+    std::fs::write(
+        &packed,
+        tiny_scenario(3, 3) + "[observation]\nneighbour_order = \"packed\"\n",
+    )
+    .unwrap();
+    let unsorted = err(distill(
+        &[&two_of_three, &three_of_three],
+        &run,
+        &["--config", packed.to_str().unwrap()],
+    ));
+    assert!(
+        unsorted.contains("neighbour_order = `by_range`") && unsorted.contains("`packed`"),
+        "{unsorted}"
+    );
     assert!(!run.join("checkpoint.safetensors").exists());
 }

@@ -39,8 +39,10 @@ use crate::run::transport::ActorCounts;
 /// of theirs that does not name `observation.team_destination` is read without it
 /// ([`without_unnamed_team_destination`]); formats 1 to 4 were written while r_avoid paid for
 /// collisions only, so one that does not name `reward.clearance.agent_obstacle` is read with a
-/// clearance of 0 ([`without_unnamed_clearance`]).
-pub const FORMAT: u32 = 5;
+/// clearance of 0 ([`without_unnamed_clearance`]); formats 1 to 5 were written while the
+/// neighbours sat in index order by default, so one that does not name
+/// `observation.neighbour_order` is read in that order ([`in_unnamed_index_order`]).
+pub const FORMAT: u32 = 6;
 /// The checkpoint's file name in a run directory.
 pub const FILE_NAME: &str = "checkpoint.safetensors";
 const METADATA_KEY: &str = "relform";
@@ -278,6 +280,17 @@ fn without_unnamed_clearance(config_toml: &str) -> anyhow::Result<String> {
     )
 }
 
+/// A format-1 to -5 configuration as it was trained: its neighbours in index order, the default
+/// before format 6's nearest first, unless it names `observation.neighbour_order`.
+fn in_unnamed_index_order(config_toml: &str) -> anyhow::Result<String> {
+    with_unnamed_key_as(
+        config_toml,
+        &["sim", "observation"],
+        "neighbour_order",
+        "\"by_index\"",
+    )
+}
+
 /// `config_toml` with `key = value` in its table `table` unless the table names `key`: a
 /// key added since the file was written, read as the file's run had it rather than at today's
 /// default. Rewritten as text before the configuration is read and validated, as
@@ -406,6 +419,9 @@ impl Checkpoint {
             );
         }
         let mut config_toml = state.config_toml.clone();
+        if state.format <= 5 {
+            config_toml = in_unnamed_index_order(&config_toml)?;
+        }
         if state.format <= 4 {
             config_toml = without_unnamed_clearance(&config_toml)?;
         }
@@ -1017,6 +1033,40 @@ mod tests {
             );
             std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
         }
+    }
+
+    #[test]
+    fn formats_1_to_5_read_in_index_order_unless_they_name_the_order() {
+        use sim::config::NeighbourOrder;
+        let saved = mappo(&sim::SimConfig::default(), 1);
+        let written = |order: Option<&str>| {
+            let mut config: toml::Table =
+                toml::from_str(&run_config(sim::SimConfig::default()).to_toml().unwrap()).unwrap();
+            let observation = config["sim"]["observation"].as_table_mut().unwrap();
+            match order {
+                Some(order) => observation.insert("neighbour_order".into(), order.into()),
+                None => observation.remove("neighbour_order"),
+            };
+            toml::to_string(&config).unwrap()
+        };
+        for (format, order, expected) in [
+            (4, None, NeighbourOrder::ByIndex),
+            (5, None, NeighbourOrder::ByIndex),
+            (5, Some("packed"), NeighbourOrder::Packed),
+            (FORMAT, None, NeighbourOrder::default()),
+            (FORMAT, Some("by_index"), NeighbourOrder::ByIndex),
+        ] {
+            let path = saved_as(&saved, format, written(order), &format!("order{format}"));
+            let loaded = Checkpoint::load(&path)
+                .unwrap_or_else(|e| panic!("format {format}, {order:?}: {e:#}"))
+                .config;
+            assert_eq!(
+                loaded.sim.observation.neighbour_order, expected,
+                "format {format}, neighbour_order {order:?}"
+            );
+            std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+        }
+        assert_eq!(NeighbourOrder::default(), NeighbourOrder::ByRange);
     }
 
     #[test]

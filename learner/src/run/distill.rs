@@ -9,10 +9,13 @@
 //! and the teacher of the team size present labels every step. The actors run the student in
 //! both modes, in sync with each version.
 //!
-//! The student's scenario is the largest teacher's with packed neighbour slots
-//! (`sim::config::NeighbourOrder`), unless another is given: teachers trained for n agents saw
-//! the n − 1 neighbours in the first slots, and packed, a team that lost any agents looks the
-//! same to the student (by index, agent 1's departure would leave a gap no teacher saw). The
+//! The student's scenario is the largest teacher's with its neighbour slots without gaps
+//! (`sim::config::NeighbourOrder::without_gaps`: packed for teachers trained by index, nearest
+//! first for teachers trained so), unless another is given: teachers trained for n agents saw
+//! the n − 1 neighbours in the first slots, and so a team that lost any agents looks the same
+//! to the student (by index, agent 1's departure would leave a gap no teacher saw). A teacher
+//! must have seen its neighbours sorted as the student's rows sort them, or none sorted: its
+//! labels are of the rows the student sees. The
 //! student is the teachers' network shape. Only the actor is trained: the checkpoint's critic
 //! stays as initialized, and `relform eval` and `relform render` use the student like any
 //! policy. The run's `config.toml` records the teachers and every distillation setting.
@@ -84,6 +87,14 @@ fn check_teachers(
                 "teachers' observation layouts differ: {name} has {}; the student's scenario ({origin}) {}",
                 checkpoint::layout_description(teacher),
                 checkpoint::layout_description(student)
+            );
+        }
+        let by_range = |c: &SimConfig| c.observation.neighbour_order == NeighbourOrder::ByRange;
+        if by_range(teacher) != by_range(student) {
+            bail!(
+                "teacher {name} was trained with observation.neighbour_order = `{}`, the student's scenario ({origin}) has `{}`: the teacher would label rows in an order it never saw",
+                teacher.observation.neighbour_order.name(),
+                student.observation.neighbour_order.name()
             );
         }
         if ckpt.config.sim.scenario.task != student.scenario.task {
@@ -166,7 +177,7 @@ pub fn distill(session: DistillSession) -> anyhow::Result<()> {
         Some(path) => (load_config(Some(path), None)?, path.display().to_string()),
         None => {
             let mut sim = largest.config.sim.clone();
-            sim.observation.neighbour_order = NeighbourOrder::Packed;
+            sim.observation.neighbour_order = sim.observation.neighbour_order.without_gaps();
             (
                 sim,
                 format!("the largest teacher's, {}", largest.path.display()),
