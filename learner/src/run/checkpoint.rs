@@ -977,18 +977,30 @@ mod tests {
         }
     }
 
+    /// `sim`'s run configuration as TOML with `key` of the table at `path` set to `value`, or
+    /// left out: a file as a version that had or lacked the key wrote it.
+    fn written_with(
+        sim: sim::SimConfig,
+        path: &[&str],
+        key: &str,
+        value: Option<toml::Value>,
+    ) -> String {
+        let mut config: toml::Table = toml::from_str(&run_config(sim).to_toml().unwrap()).unwrap();
+        let table = path.iter().fold(&mut config, |table, name| {
+            table[*name].as_table_mut().unwrap()
+        });
+        match value {
+            Some(value) => table.insert(key.into(), value),
+            None => table.remove(key),
+        };
+        toml::to_string(&config).unwrap()
+    }
+
     #[test]
     fn formats_1_to_3_read_without_the_team_destination_unless_they_name_it() {
         let saved = mappo(&sim::SimConfig::default(), 1);
         let written = |sim: sim::SimConfig, observation: Option<toml::Table>| {
-            let mut config: toml::Table =
-                toml::from_str(&run_config(sim).to_toml().unwrap()).unwrap();
-            let sim = config["sim"].as_table_mut().unwrap();
-            match observation {
-                Some(table) => sim.insert("observation".into(), table.into()),
-                None => sim.remove("observation"),
-            };
-            toml::to_string(&config).unwrap()
+            written_with(sim, &["sim"], "observation", observation.map(Into::into))
         };
         let order_only = toml::toml! { neighbour_order = "by_index" };
         let naming_it = toml::toml! { team_destination = true };
@@ -1040,14 +1052,13 @@ mod tests {
         use sim::config::NeighbourOrder;
         let saved = mappo(&sim::SimConfig::default(), 1);
         let written = |order: Option<&str>| {
-            let mut config: toml::Table =
-                toml::from_str(&run_config(sim::SimConfig::default()).to_toml().unwrap()).unwrap();
-            let observation = config["sim"]["observation"].as_table_mut().unwrap();
-            match order {
-                Some(order) => observation.insert("neighbour_order".into(), order.into()),
-                None => observation.remove("neighbour_order"),
-            };
-            toml::to_string(&config).unwrap()
+            let sim = sim::SimConfig::default();
+            written_with(
+                sim,
+                &["sim", "observation"],
+                "neighbour_order",
+                order.map(Into::into),
+            )
         };
         for (format, order, expected) in [
             (4, None, NeighbourOrder::ByIndex),
@@ -1073,14 +1084,13 @@ mod tests {
     fn formats_1_to_4_read_without_the_obstacle_clearance_unless_they_name_it() {
         let saved = mappo(&sim::SimConfig::default(), 1);
         let written = |clearance: Option<toml::Table>| {
-            let mut config: toml::Table =
-                toml::from_str(&run_config(sim::SimConfig::default()).to_toml().unwrap()).unwrap();
-            let reward = config["sim"]["reward"].as_table_mut().unwrap();
-            match clearance {
-                Some(table) => reward.insert("clearance".into(), table.into()),
-                None => reward.remove("clearance"),
-            };
-            toml::to_string(&config).unwrap()
+            let sim = sim::SimConfig::default();
+            written_with(
+                sim,
+                &["sim", "reward"],
+                "clearance",
+                clearance.map(Into::into),
+            )
         };
         let agents_only = toml::toml! { agent_agent = 0.05 };
         let naming_it = toml::toml! { agent_obstacle = 0.2 };

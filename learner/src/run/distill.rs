@@ -34,7 +34,6 @@ use std::time::Instant;
 use actors::policy::ValueScale;
 use shm_schema::control::Mode;
 use shm_schema::rollout_chunk::{EpisodeRecord, flags};
-use sim::config::NeighbourOrder;
 use sim::{ObsLayout, SimConfig};
 
 use crate::algo::curriculum::{Curriculum, CurriculumPlan};
@@ -89,12 +88,17 @@ fn check_teachers(
                 checkpoint::layout_description(student)
             );
         }
-        let by_range = |c: &SimConfig| c.observation.neighbour_order == NeighbourOrder::ByRange;
-        if by_range(teacher) != by_range(student) {
+        // Rows without gaps are the same in the teacher's order and the student's, or the
+        // teacher would label rows laid out in an order it never saw.
+        let (taught, asked) = (
+            teacher.observation.neighbour_order,
+            student.observation.neighbour_order,
+        );
+        if taught.without_gaps() != asked.without_gaps() {
             bail!(
                 "teacher {name} was trained with observation.neighbour_order = `{}`, the student's scenario ({origin}) has `{}`: the teacher would label rows in an order it never saw",
-                teacher.observation.neighbour_order.name(),
-                student.observation.neighbour_order.name()
+                taught.name(),
+                asked.name()
             );
         }
         if ckpt.config.sim.scenario.task != student.scenario.task {
