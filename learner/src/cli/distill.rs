@@ -14,7 +14,8 @@ pub struct DistillArgs {
     /// runs/teachers/3 --teacher runs/teachers/4 --teacher runs/teachers/5`).
     #[arg(long, required = true)]
     pub teacher: Vec<PathBuf>,
-    /// The student's scenario (default: the largest teacher's, with packed neighbour slots).
+    /// The student's scenario (default: the largest teacher's, its neighbour slots without
+    /// gaps: packed for teachers by index, else the teachers' order).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Where the run writes config.toml, distill.jsonl and the student's checkpoint.

@@ -145,7 +145,8 @@ pub struct DistillMetrics {
 pub struct DistillSession {
     /// The teachers: a run directory or checkpoint each, one per team size.
     pub teachers: Vec<PathBuf>,
-    /// The student's scenario (default: the largest teacher's, with packed neighbour slots).
+    /// The student's scenario (default: the largest teacher's, its neighbour slots without
+    /// gaps: packed for teachers by index, else the teachers' order).
     pub scenario: Option<PathBuf>,
     /// Where the run writes `config.toml`, `distill.jsonl` and the student's checkpoint.
     pub run_dir: PathBuf,
