@@ -983,14 +983,14 @@ mod tests {
         sim: sim::SimConfig,
         path: &[&str],
         key: &str,
-        value: Option<toml::Value>,
+        value: Option<impl Into<toml::Value>>,
     ) -> String {
         let mut config: toml::Table = toml::from_str(&run_config(sim).to_toml().unwrap()).unwrap();
         let table = path.iter().fold(&mut config, |table, name| {
             table[*name].as_table_mut().unwrap()
         });
         match value {
-            Some(value) => table.insert(key.into(), value),
+            Some(value) => table.insert(key.into(), value.into()),
             None => table.remove(key),
         };
         toml::to_string(&config).unwrap()
@@ -1000,7 +1000,7 @@ mod tests {
     fn formats_1_to_3_read_without_the_team_destination_unless_they_name_it() {
         let saved = mappo(&sim::SimConfig::default(), 1);
         let written = |sim: sim::SimConfig, observation: Option<toml::Table>| {
-            written_with(sim, &["sim"], "observation", observation.map(Into::into))
+            written_with(sim, &["sim"], "observation", observation)
         };
         let order_only = toml::toml! { neighbour_order = "by_index" };
         let naming_it = toml::toml! { team_destination = true };
@@ -1052,12 +1052,11 @@ mod tests {
         use sim::config::NeighbourOrder;
         let saved = mappo(&sim::SimConfig::default(), 1);
         let written = |order: Option<&str>| {
-            let sim = sim::SimConfig::default();
             written_with(
-                sim,
+                sim::SimConfig::default(),
                 &["sim", "observation"],
                 "neighbour_order",
-                order.map(Into::into),
+                order,
             )
         };
         for (format, order, expected) in [
@@ -1084,12 +1083,11 @@ mod tests {
     fn formats_1_to_4_read_without_the_obstacle_clearance_unless_they_name_it() {
         let saved = mappo(&sim::SimConfig::default(), 1);
         let written = |clearance: Option<toml::Table>| {
-            let sim = sim::SimConfig::default();
             written_with(
-                sim,
+                sim::SimConfig::default(),
                 &["sim", "reward"],
                 "clearance",
-                clearance.map(Into::into),
+                clearance,
             )
         };
         let agents_only = toml::toml! { agent_agent = 0.05 };
