@@ -11,8 +11,9 @@
 //! ```
 //!
 //! with one `neighbours` entry per other slot of the policy (N_max − 1, in the other agents'
-//! index order; `null` for a neighbour not heard, which is a masked slot, not an error — a
-//! policy trained with `observation.neighbour_order = "packed"` moves the ones heard up), the
+//! index order; `null` for a neighbour not heard, which is a masked slot, not an error — for a
+//! policy trained with `observation.neighbour_order = "by_range"` (the default) or `"packed"`
+//! the runtime moves the ones heard up, nearest first or in index order), the
 //! destination, and the lidar's shortest return (`null` when nothing is within range) or the
 //! whole `scan` (one range per ray, evenly over 2π from the heading, counter-clockwise). Ranges
 //! are in m, bearings in rad in the vehicle's frame, positive to the left. `"reset": true`

@@ -8,7 +8,7 @@
 //! |---------------|---------|--------------------------------|-----------------------------|
 //! | `obs`         | f32     | N_max · width                  | `ObsLayout::width()` floats |
 //! | `shared_obs`  | f32     | N_max · shared_width           | `ObsLayout::shared_width()` |
-//! | `rewards`     | f32     | N_max                          | `World::learning_rewards`: the team mean r (default) or r_i |
+//! | `rewards`     | f32     | N_max                          | `World::learning_rewards`: r_i (default) or the team mean |
 //! | `active`      | u8      | N_max                          | [`crate::Presence`] as u8   |
 //! | `dones`       | u8      | 1                              | [`Done`] as u8              |
 //!
